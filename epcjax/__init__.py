@@ -1,0 +1,30 @@
+"""epcjax: a differentiable simulator of electro-pneumatic clutch actuators, in JAX.
+
+Importing epcjax enables float64 in JAX (``jax_enable_x64``) once, for the whole process: the
+plant's states span 1e-7 m valve strokes to 1e6 Pa pressures, and the implicit solvers fail in
+float32 at the working tolerances. Set it before creating any JAX array you pass to epcjax.
+
+Physics from K. Szimandl (2015), PhD thesis, BME; equations restated in MODEL.md.
+"""
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+from . import characteristic, inputs, params, scenarios, switches  # noqa: E402
+from .characteristic import CubicFl2, PchipTable  # noqa: E402
+from .inputs import DutySchedule, IdealValveFlow, MassFlowSchedule, MaxMassFlow  # noqa: E402
+from .models import M0, M1, M2, make_model  # noqa: E402
+from .params import Params, default_params  # noqa: E402
+from .scenarios import get_scenario  # noqa: E402
+from .smoothing import DEFAULT, HARD, Smoothing  # noqa: E402
+from .solve import SolveError, SolverConfig, Trajectory, simulate, solve  # noqa: E402
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "M0", "M1", "M2", "make_model", "Params", "default_params", "Smoothing", "DEFAULT", "HARD",
+    "DutySchedule", "MassFlowSchedule", "IdealValveFlow", "MaxMassFlow", "PchipTable", "CubicFl2",
+    "SolverConfig", "SolveError", "Trajectory", "solve", "simulate", "get_scenario",
+    "characteristic", "inputs", "params", "scenarios", "switches",
+]  # fmt: skip

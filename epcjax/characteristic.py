@@ -1,0 +1,176 @@
+"""The clutch load characteristic Fl(x_pst), a replaceable component (Fig. 2.6, MODEL.md 2).
+
+Three implementations, all differentiable in ``x`` and in their coefficients/knot values:
+
+* `PchipTable` - a C1 monotone-preserving piecewise cubic (PCHIP, Fritsch-Butland slopes, via
+  ``interpax.interp1d(method="monotonic")``) through a knot table, extrapolated linearly with the
+  end slopes. `PchipTable.default()` is the canonical table of MODEL.md (the default of M0);
+  build one from measured data with ``PchipTable(x_knots, F_knots)``.
+* `CubicFl2` - the third-order polynomial Fl2 of M1/M2 (helper spring merged in, M1A7).
+
+Each characteristic says whether it already contains the helper spring (``merged``). Every
+model asks for ``Fl2(x) = Fl(x) - c_hsp (x_hsp0 - x)`` through `load_force_fl2`, so any
+characteristic works with any model: M0 with the cubic, M1/M2 with the table.
+
+``scale`` multiplies the whole characteristic (a leaf: domain randomisation, sensitivity).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import interpax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float
+
+from ._validate import check_finite, check_positive, is_concrete
+
+# MODEL.md 2: the canonical knot table of Fl(x) [x in mm, Fl in N].
+CANONICAL_X_MM = (0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.071, 7.0, 10.0, 11.0, 12.0, 13.5, 15.43, 17.5, 20.0, 22.0)
+CANONICAL_F_N = (
+    600.0, 1900.0, 2950.0, 3750.0, 4300.0, 4650.0, 4849.34, 4856.2507,
+    4700.0, 4950.0, 5400.0, 6200.0, 7256.0, 8350.0, 9350.0, 9950.0,
+)  # fmt: skip
+
+# MODEL.md 2: Fl2(x) = c1 x + c2 x^2 + c3 x^3 [x in m, N].
+CUBIC_FL2 = (1.757567057e6, -2.321384456e8, 9.813212706e9)
+
+_GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(64)
+
+
+def _arr(x) -> Array:
+    return jnp.asarray(x, dtype=float)
+
+
+class LoadCharacteristic(eqx.Module):
+    """Base class: ``force(x)`` [N] at piston stroke ``x`` [m]; ``merged`` tells whether the
+    helper spring ``c_hsp (x_hsp0 - x)`` is already subtracted (then ``force`` is Fl2)."""
+
+    def force(self, x):
+        raise NotImplementedError
+
+    def slope(self, x):
+        """d force / dx [N/m]."""
+        import jax
+
+        return jnp.vectorize(jax.grad(lambda xx: self.force(xx)))(jnp.asarray(x, dtype=float))
+
+    def potential(self, x):
+        """Antiderivative ``int_0^x force(s) ds`` [J] (Gauss-Legendre, 64 nodes, by default)."""
+        x = jnp.asarray(x, dtype=float)
+        s = 0.5 * x[..., None] * (_GL_NODES + 1.0)
+        return 0.5 * x * jnp.sum(_GL_WEIGHTS * self.force(s), axis=-1)
+
+    @property
+    def merged(self) -> bool:
+        raise NotImplementedError
+
+
+class PchipTable(LoadCharacteristic):
+    """Fl(x) through knots, C1 monotone-preserving piecewise cubic, linear outside the table.
+
+    Attributes:
+        x_knots: strictly increasing strokes [m], at least 3.
+        F_knots: forces at the knots [N].
+        scale: factor on the whole characteristic [-].
+        is_fl2: the table is Fl2 (helper spring merged) rather than Fl (static).
+    """
+
+    x_knots: Float[Array, " n"] = eqx.field(converter=_arr)
+    F_knots: Float[Array, " n"] = eqx.field(converter=_arr)
+    scale: Float[Array, ""] = eqx.field(converter=_arr, default=1.0)
+    is_fl2: bool = eqx.field(static=True, default=False)
+
+    def __check_init__(self):
+        name = type(self).__name__
+        check_finite(name, "x_knots", self.x_knots)
+        check_finite(name, "F_knots", self.F_knots)
+        check_positive(name, "scale", self.scale)
+        if self.x_knots.ndim != 1 or self.x_knots.shape != self.F_knots.shape[-1:]:
+            raise ValueError(
+                f"{name}: x_knots {self.x_knots.shape} and F_knots {self.F_knots.shape} must be "
+                "1-d of the same length"
+            )
+        if self.x_knots.shape[0] < 3:
+            raise ValueError(f"{name}: need at least 3 knots, got {self.x_knots.shape[0]}")
+        if is_concrete(self.x_knots) and not np.all(np.diff(np.asarray(self.x_knots)) > 0):
+            raise ValueError(f"{name}.x_knots must be strictly increasing, got {np.asarray(self.x_knots)}")
+
+    @classmethod
+    def default(cls) -> "PchipTable":
+        """The canonical table of MODEL.md 2 (Fl, helper spring separate)."""
+        return cls(np.asarray(CANONICAL_X_MM) * 1e-3, np.asarray(CANONICAL_F_N))
+
+    @property
+    def merged(self) -> bool:
+        return self.is_fl2
+
+    def _pchip(self, xq, derivative=0):
+        return interpax.interp1d(xq, self.x_knots, self.F_knots, method="monotonic", derivative=derivative)
+
+    def force(self, x):
+        x = jnp.asarray(x, dtype=float)
+        x0, xn = self.x_knots[0], self.x_knots[-1]
+        ends = jnp.stack([x0, xn])
+        f_end = self._pchip(ends)
+        s_end = self._pchip(ends, derivative=1)
+        flat = jnp.clip(x, x0, xn).reshape(-1)
+        inner = self._pchip(flat).reshape(x.shape)
+        below = f_end[0] + s_end[0] * (x - x0)
+        above = f_end[1] + s_end[1] * (x - xn)
+        return self.scale * jnp.where(x < x0, below, jnp.where(x > xn, above, inner))
+
+
+class CubicFl2(LoadCharacteristic):
+    """Fl2(x) = scale (c1 x + c2 x^2 + c3 x^3), the M1/M2 characteristic (helper spring merged).
+
+    Attributes:
+        c1 [N/m], c2 [N/m^2], c3 [N/m^3], scale [-].
+    """
+
+    c1: Float[Array, ""] = eqx.field(converter=_arr, default=CUBIC_FL2[0])
+    c2: Float[Array, ""] = eqx.field(converter=_arr, default=CUBIC_FL2[1])
+    c3: Float[Array, ""] = eqx.field(converter=_arr, default=CUBIC_FL2[2])
+    scale: Float[Array, ""] = eqx.field(converter=_arr, default=1.0)
+
+    def __check_init__(self):
+        name = type(self).__name__
+        for f in ("c1", "c2", "c3"):
+            check_finite(name, f, getattr(self, f))
+        check_positive(name, "scale", self.scale)
+
+    @property
+    def merged(self) -> bool:
+        return True
+
+    def force(self, x):
+        x = jnp.asarray(x, dtype=float)
+        return self.scale * (self.c1 * x + self.c2 * x**2 + self.c3 * x**3)
+
+    def slope(self, x):
+        x = jnp.asarray(x, dtype=float)
+        return self.scale * (self.c1 + 2.0 * self.c2 * x + 3.0 * self.c3 * x**2)
+
+    def potential(self, x):
+        x = jnp.asarray(x, dtype=float)
+        return self.scale * (self.c1 * x**2 / 2 + self.c2 * x**3 / 3 + self.c3 * x**4 / 4)
+
+
+def load_force_fl2(load: LoadCharacteristic, c_hsp: ArrayLike, x_hsp0: ArrayLike, x_pst: ArrayLike):
+    """Fl2(x) = Fl(x) - c_hsp (x_hsp0 - x) [N] (M1A7), whatever the characteristic holds.
+
+    In (2.65) the helper spring force ``c_hsp (x_hsp0 - x)`` and ``-Fl(x)`` appear together, so
+    ``-Fl2`` is the whole spring force on the piston in every model.
+    """
+    F = load.force(x_pst)
+    if load.merged:
+        return F
+    return F - c_hsp * (x_hsp0 - x_pst)
+
+
+def load_potential_fl2(load: LoadCharacteristic, c_hsp, x_hsp0, x_pst):
+    """int_0^x Fl2(s) ds [J], the spring potential of the energy function (4.26)."""
+    P = load.potential(x_pst)
+    if load.merged:
+        return P
+    return P - c_hsp * (x_hsp0 * x_pst - 0.5 * x_pst**2)

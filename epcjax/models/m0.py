@@ -1,0 +1,139 @@
+"""M0: the detailed hybrid model of Chapter 2, 16 states (2.46), 4 duties, 5 disturbances."""
+
+from __future__ import annotations
+
+from typing import ClassVar
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..characteristic import load_force_fl2
+from ..params import Params, Valve, default_params
+from ..physics import chamber, piston, power_stage, valve
+from ..physics.flow import orifice_flow
+from ..smoothing import DEFAULT, Smoothing
+from ..switches import sign
+from .base import PlantModel
+
+VALVES = ("sl", "bl", "se", "be")
+STATE_NAMES = tuple(f"{q}_{j}" for j in VALVES for q in ("i", "v", "x")) + ("m_ch", "p_ch", "v_pst", "x_pst")
+OUTPUT_NAMES = ("i_sl", "i_bl", "i_se", "i_be", "p_ch", "x_pst", "U_sup", "p_sup")  # (2.49)
+
+
+def _four_valves(params: Params) -> Valve:
+    """The small/big parameter sets arranged as [sl, bl, se, be] (leaves of shape (..., 4))."""
+    return jax.tree_util.tree_map(
+        lambda s, b: jnp.stack([s, b, s, b], axis=-1), params.small, params.big
+    )
+
+
+FREE, SLIP, STICK = 0, 1, 2  # friction modes, see `HybridMode`
+
+
+class HybridMode(eqx.Module):
+    """Discrete state of the hard-mode hybrid automaton (leaves: no recompilation).
+
+    Ordinary solves leave it at its default. The exact hard-mode solver `epcjax.hybrid` sets it
+    phase by phase:
+
+    * ``friction`` = `FREE` (0): F_fr = F_c sign(v_pst) with the smoothing's width;
+      `SLIP` (1): F_fr = F_c ``direction`` (a slip phase of known sign, Table 2.6 HM12,1/3);
+      `STICK` (2): F_fr equals the applied force, so v_pst stays 0 (HM12,2).
+    * ``released`` (4,): per valve, the coil current has reached 0 after a switch-off, so the
+      power stage holds HM3 (u_term = 0, i = 0) exactly instead of the avalanche HM2.
+    """
+
+    friction: jnp.ndarray = eqx.field(converter=lambda v: jnp.asarray(v, dtype=jnp.int32), default=FREE)
+    direction: jnp.ndarray = eqx.field(converter=lambda v: jnp.asarray(v, dtype=float), default=0.0)
+    released: jnp.ndarray = eqx.field(converter=lambda v: jnp.asarray(v, dtype=bool), default=(False,) * 4)
+
+
+class M0(PlantModel):
+    """The detailed model: four valves with power stages, chamber mass and energy, piston.
+
+    State (2.46): [i, v, x] for sl, bl, se, be, then m_ch [kg], p_ch [Pa], v_pst [m/s],
+    x_pst [m]. Input u = [md_sl, md_bl, md_se, md_be] (2.48). Disturbances from
+    ``params.disturbances`` (2.47).
+    """
+
+    params: Params = eqx.field(default_factory=lambda: default_params("m0"))
+    smoothing: Smoothing = DEFAULT
+    mode: HybridMode = eqx.field(default_factory=HybridMode)
+
+    name: ClassVar[str] = "m0"
+    state_names: ClassVar[tuple[str, ...]] = STATE_NAMES
+    input_kind: ClassVar[str] = "duty"
+    state_scale: ClassVar[np.ndarray] = np.array([1.0, 1.0, 1e-3] * 4 + [1e-3, 1e5, 0.1, 1e-2])
+
+    def _algebraic(self, y, md):
+        """Everything the state equations need: voltages, flows, volume, temperature."""
+        p, sm = self.params, self.smoothing
+        d, c = p.disturbances, p.constants
+        valves = _four_valves(p)
+        i, v, x = y[0:12:3], y[1:12:3], y[2:12:3]
+        m_ch, p_ch, v_pst, x_pst = y[12], y[13], y[14], y[15]
+        V = chamber.volume(x_pst, p.chamber.V_d, p.piston.A_pst)  # (2.23)
+        u_term = power_stage.terminal_voltage(md, i, d.U_sup, p.power_stage, sm, self.mode.released)  # (2.43)
+        # Port pressures and upstream densities: load valves p_sup -> p_ch, exhaust p_ch -> p_amb.
+        p_in = jnp.stack([d.p_sup, d.p_sup, p_ch, p_ch])
+        p_out = jnp.stack([p_ch, p_ch, d.p_amb, d.p_amb])
+        rho_sup = d.p_sup / (c.R * d.T_sup)
+        rho_in = jnp.stack([rho_sup, rho_sup, m_ch / V, m_ch / V])
+        A = valve.flow_area(x, valves, sm)  # Table 2.4
+        sigma = orifice_flow(valves.alpha * A, p_in, rho_in, p_out, c.kappa, sm)  # (2.67)-(2.68)
+        return dict(valves=valves, i=i, v=v, x=x, m_ch=m_ch, p_ch=p_ch, v_pst=v_pst, x_pst=x_pst,
+                    V=V, u_term=u_term, p_in=p_in, p_out=p_out, sigma=sigma)  # fmt: skip
+
+    def vector_field(self, t, y, md):
+        """dy/dt of (2.51)-(2.66)."""
+        p, sm = self.params, self.smoothing
+        d, c = p.disturbances, p.constants
+        a = self._algebraic(y, md)
+        dvalves = valve.valve_rates(
+            a["i"], a["v"], a["x"], md, d.U_sup, a["p_in"], a["p_out"], a["u_term"], a["valves"], c.mu0, sm
+        )  # (2.51)-(2.62), shape (3, 4)
+        sigma = a["sigma"]
+        sigma_in, sigma_out = sigma[0] + sigma[1], sigma[2] + sigma[3]
+        dm = chamber.mass_rate(sigma_in, sigma_out)  # (2.63)
+        dp = chamber.pressure_rate(
+            a["p_ch"], a["m_ch"], a["V"], a["v_pst"], sigma_in, sigma_out, d.T_sup, d.T_amb,
+            c.kappa, c.R, p.chamber.k_ht, p.chamber.A_ht, p.piston.A_pst,
+        )  # (2.64)
+        applied, F_c = self.piston_forces(a)
+        friction = self._friction(applied, F_c, a["v_pst"])  # Table 2.6
+        dv_pst = piston.acceleration(applied, friction, p.piston)  # (2.65)
+        dx_pst = a["v_pst"]  # (2.66)
+        return jnp.concatenate([dvalves.T.reshape(-1), jnp.stack([dm, dp, dv_pst, dx_pst])])
+
+    def piston_forces(self, a):
+        """(applied force without friction [N], friction level F_c [N]) from `_algebraic`'s dict."""
+        p = self.params
+        fl2 = load_force_fl2(p.load, p.piston.c_hsp, p.piston.x_hsp0, a["x_pst"])  # Fl - helper spring
+        limit = piston.limit_force(a["x_pst"], a["v_pst"], p.piston, self.smoothing)  # Table 2.5
+        applied = piston.applied_force(a["p_ch"], p.disturbances.p_amb, a["v_pst"], fl2, limit, p.piston)
+        return applied, piston.friction_level(a["p_ch"], p.disturbances.p_amb, p.piston)
+
+    def _friction(self, applied, F_c, v_pst):
+        """F_fr [N] in the current `HybridMode` (HM12,1-3 of Table 2.6)."""
+        free = F_c * sign(v_pst, self.smoothing.w("v_pst"))
+        mode = self.mode.friction
+        return jnp.where(mode == SLIP, F_c * self.mode.direction, jnp.where(mode == STICK, applied, free))
+
+    def outputs(self, t, y, md):
+        """u_term_* [V], sigma_* [kg/s], T_ch [K], V_ch [m^3] and the measured outputs (2.69)."""
+        p = self.params
+        a = self._algebraic(y, md)
+        out = {f"u_term_{j}": a["u_term"][k] for k, j in enumerate(VALVES)}
+        out.update({f"sigma_{j}": a["sigma"][k] for k, j in enumerate(VALVES)})
+        out["T_ch"] = chamber.temperature(a["p_ch"], a["V"], a["m_ch"], p.constants.R)  # (2.25)
+        out["V_ch"] = a["V"]
+        out["y"] = measured_outputs(y, p)
+        return out
+
+
+def measured_outputs(y, params: Params):
+    """y = C x + E d (2.69)-(2.71): [i_sl, i_bl, i_se, i_be, p_ch, x_pst, U_sup, p_sup]."""
+    d = params.disturbances
+    return jnp.stack([y[0], y[3], y[6], y[9], y[13], y[15], d.U_sup, d.p_sup])

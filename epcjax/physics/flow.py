@@ -1,0 +1,41 @@
+"""Isentropic orifice flow (2.28) with the flow modes of Table 2.3."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from ..smoothing import Smoothing
+from ..switches import clip
+
+
+def critical_ratio(kappa):
+    """Pi_crit = (2 / (kappa + 1))^(kappa / (kappa - 1)) (2.45); 0.5283 for air."""
+    return (2.0 / (kappa + 1.0)) ** (kappa / (kappa - 1.0))
+
+
+def _safe_sqrt(y):
+    # sqrt with a zero (not infinite) derivative at y = 0 and no NaN below it: the flow of
+    # (2.28) vanishes like sqrt(1 - Pi) as the pressures equalise.
+    positive = y > 0.0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, y, 1.0)), 0.0)
+
+
+def psi(Pi, kappa, sm: Smoothing):
+    """Flow function Psi(Pi) = sqrt(2 kappa/(kappa-1) (Pi^(2/kappa) - Pi^((kappa+1)/kappa))).
+
+    Pi is clipped to [Pi_crit, 1] (Table 2.3: HM5,2/HM6,2 choked flow below Pi_crit; A6: no
+    reverse flow above 1). Psi is maximal at Pi_crit, so the choke clip is C1 even when hard.
+    """
+    Pi_c = clip(Pi, critical_ratio(kappa), 1.0, sm.w("Pi"))
+    y = 2.0 * kappa / (kappa - 1.0) * (Pi_c ** (2.0 / kappa) - Pi_c ** ((kappa + 1.0) / kappa))
+    return _safe_sqrt(y)
+
+
+def orifice_flow(A_eff, p_up, rho_up, p_down, kappa, sm: Smoothing):
+    """Mass flow sigma = A_eff sqrt(p_up rho_up) Psi(p_down / p_up) [kg/s] (2.28).
+
+    Written with the upstream density rho_up [kg/m^3]: for the load valves rho = p_sup/(R T_sup)
+    gives (2.67), p_sup Psi / sqrt(R T_sup); for the exhaust valves rho = m_ch / V gives (2.68),
+    sqrt(p_ch m_ch / V) Psi. A_eff = alpha A(x) [m^2].
+    """
+    return A_eff * jnp.sqrt(p_up * rho_up) * psi(p_down / p_up, kappa, sm)

@@ -1,0 +1,1 @@
+"""Policy training on the epcjax environments (issue 5: not built yet)."""
