@@ -327,14 +327,11 @@ def replace(params: Params, **values) -> Params:
     """A copy of ``params`` with the named parameters replaced (works on tracers: use it inside
     ``jax.grad``/``vmap`` to make parameters functions of ``lambda``). Shapes may differ from the
     defaults (e.g. a batch axis for vmapping)."""
-    wheres, reps = [], []
-    for name, value in values.items():
-        for path in _lookup(name):
-            wheres.append(path)
-            reps.append(jnp.asarray(value, dtype=float))
-    if not wheres:
-        return params
-    new = eqx.tree_at(lambda p: [w(p) for w in wheres], params, reps)
+    new = params
+    for name, value in values.items():  # in order: a later name overrides an earlier alias
+        paths = _lookup(name)
+        v = jnp.asarray(value, dtype=float)
+        new = eqx.tree_at(lambda p: [w(p) for w in paths], new, [v] * len(paths))
     _validate_concrete(new, values)
     return new
 

@@ -5,7 +5,7 @@ Every hybrid mode of the thesis' Tables 2.2-2.6 is written with one of five func
 | function | hard meaning | used for |
 |---|---|---|
 | `step(x, w)`   | ``1[x > 0]``       | mode gates: duty > 0, current > 0, valve open/closed, stop contact |
-| `ramp(x, w)`   | ``max(0, x)``      | one-sided contact forces (Tables 2.4, 2.5) |
+| `ramp(x, w)`   | ``max(0, x)``      | one-sided contact forces (Tables 2.4, 2.5), no reverse flow (A6) |
 | `sign(x, w)`   | ``sign(x)``        | Coulomb friction (Table 2.6) |
 | `smax`/`smin`  | ``max(a, b)``/``min(a, b)`` | choked-flow limit of the pressure ratio (Table 2.3) |
 | `clip(x, lo, hi, w)` | ``clip(x, lo, hi)`` | flow cross-section (Table 2.4), pressure ratio (Table 2.3) |
@@ -25,9 +25,10 @@ fraction of the avalanche voltage. With compact support the smooth model equals 
 everywhere except inside the thin bands, its Jacobian is continuous (what the implicit
 solvers' Newton iterations need), and the difference to the hard model vanishes with the width.
 
-The band of ``step`` is placed with ``edge``: ``"centre"`` is ``[-w/2, w/2]``; ``"above"`` is
-``[0, w]`` (so that ``step(0) == 0`` exactly: used for the duty test ``md > 0`` and the
-current test ``i > 0``, whose off-state sits exactly at zero).
+The band of ``step`` and ``ramp`` is placed with ``edge``: ``"centre"`` is ``[-w/2, w/2]``;
+``"above"`` is ``[0, w]``, so that the switch is exactly off at and below zero: used for the duty
+test ``md > 0``, the current test ``i > 0``, the flow area of a closed valve and the flow at
+equal pressures, whose off-states sit exactly at zero.
 """
 
 from __future__ import annotations
@@ -57,16 +58,21 @@ def step(x: ArrayLike, w: float | None, edge: Edge = "centre"):
     return t * t * (3.0 - 2.0 * t)
 
 
-def ramp(x: ArrayLike, w: float | None):
-    """Smooth ``max(0, x)``: 0 for ``x <= -w/2``, ``x`` for ``x >= w/2``, C2 in between.
+def ramp(x: ArrayLike, w: float | None, edge: Edge = "centre"):
+    """Smooth ``max(0, x)``, exact outside its band. Hard: ``max(0, x)``.
 
-    It is the integral of ``step(., w)`` (centred band), so its slope is that step.
-    Hard: ``max(0, x)``.
+    ``edge="centre"``: band ``[-w/2, w/2]``, the integral of ``step(., w)`` (C2), so
+    ``ramp' = step``; ``ramp(0) = 3w/32``.
+    ``edge="above"``: band ``[0, w]``, ``w (2 s^2 - s^3)`` with ``s = x/w`` (C1, monotone,
+    ``0 <= ramp <= max(0, x)``): exactly 0 for ``x <= 0``, for quantities that must vanish there
+    (a closed valve's flow area, the flow at equal pressures).
     """
     x = jnp.asarray(x)
     if w is None:
         return jnp.maximum(x, 0.0)
-    t = _band_coordinate(x, w, "centre")
+    t = _band_coordinate(x, w, edge)
+    if edge == "above":
+        return jnp.where(x >= w, x, w * t * t * (2.0 - t))
     inside = w * (t**3 - 0.5 * t**4)
     return jnp.where(x >= 0.5 * w, x, inside)
 
@@ -89,12 +95,13 @@ def smin(a: ArrayLike, b: ArrayLike, w: float | None):
     return jnp.asarray(a) - ramp(jnp.asarray(a) - b, w)
 
 
-def clip(x: ArrayLike, lo: ArrayLike, hi: ArrayLike, w: float | None):
+def clip(x: ArrayLike, lo: ArrayLike, hi: ArrayLike, w: float | None, lo_edge: Edge = "centre"):
     """Smooth ``clip(x, lo, hi)`` = ``lo + ramp(x - lo) - ramp(x - hi)``.
 
-    Exact outside the two bands around ``lo`` and ``hi``; requires ``hi - lo >= w``.
+    Exact outside the two bands around ``lo`` and ``hi``; requires ``hi - lo >= w``. With
+    ``lo_edge="above"`` the lower band is ``[lo, lo + w]``, so ``clip == lo`` exactly for ``x <= lo``.
     """
     x = jnp.asarray(x)
     if w is None:
         return jnp.clip(x, lo, hi)
-    return lo + ramp(x - lo, w) - ramp(x - hi, w)
+    return lo + ramp(x - lo, w, lo_edge) - ramp(x - hi, w)

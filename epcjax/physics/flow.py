@@ -5,7 +5,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from ..smoothing import Smoothing
-from ..switches import clip
+from ..switches import ramp, smax
 
 
 def critical_ratio(kappa):
@@ -25,8 +25,13 @@ def psi(Pi, kappa, sm: Smoothing):
 
     Pi is clipped to [Pi_crit, 1] (Table 2.3: HM5,2/HM6,2 choked flow below Pi_crit; A6: no
     reverse flow above 1). Psi is maximal at Pi_crit, so the choke clip is C1 even when hard.
+    The smooth upper clip has its band below 1 (``1 - ramp(1 - Pi, edge="above")``): the flow
+    is exactly 0 at equal pressures, and Psi stays Lipschitz as Pi -> 1 (linear there, like a
+    laminar orifice, instead of the infinite slope of sqrt(1 - Pi)).
     """
-    Pi_c = clip(Pi, critical_ratio(kappa), 1.0, sm.w("Pi"))
+    w = sm.w("Pi")
+    below_one = 1.0 - ramp(1.0 - Pi, w, edge="above")  # HM: Pi <= 1 (A6)
+    Pi_c = smax(below_one, critical_ratio(kappa), w)  # HM5,2 / HM6,2: choked
     y = 2.0 * kappa / (kappa - 1.0) * (Pi_c ** (2.0 / kappa) - Pi_c ** ((kappa + 1.0) / kappa))
     return _safe_sqrt(y)
 

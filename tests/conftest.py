@@ -1,0 +1,54 @@
+"""Shared fixtures: models and solved scenario trajectories, compiled once per session."""
+
+from __future__ import annotations
+
+import functools
+
+import pytest
+from hypothesis import settings
+
+import epcjax
+
+# JAX dispatches eagerly op by op in property tests: no per-example deadline (the machines are shared).
+settings.register_profile("epcjax", deadline=None, max_examples=60)
+settings.load_profile("epcjax")
+
+# One output-grid length for every scenario run in the tests, so that each model compiles once.
+N_SAVE = 2801
+
+
+@pytest.fixture(scope="session")
+def models():
+    return {
+        "m0": epcjax.make_model("m0"),
+        "m0_hard": epcjax.make_model("m0", smoothing="hard"),
+        "m1": epcjax.make_model("m1"),
+        "m1_hard": epcjax.make_model("m1", smoothing="hard"),
+        "m2": epcjax.make_model("m2"),
+    }
+
+
+@pytest.fixture(scope="session")
+def run(models):
+    """``run(model_key, scenario)`` -> Trajectory (cached for the session)."""
+
+    @functools.cache
+    def _run(key: str, scenario: str):
+        return epcjax.simulate(models[key], scenario, n_save=N_SAVE)
+
+    return _run
+
+
+@pytest.fixture(scope="session")
+def outputs(models, run):
+    """``outputs(model_key, scenario)`` -> dict of algebraic outputs along the trajectory."""
+    from epcjax.scenarios import get_scenario
+    from epcjax.solve import evaluate_outputs
+
+    @functools.cache
+    def _outputs(key: str, scenario: str):
+        model = models[key]
+        setup = get_scenario(scenario).setup(model.name)
+        return evaluate_outputs(model, setup.inputs, run(key, scenario))
+
+    return _outputs
