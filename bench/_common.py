@@ -43,6 +43,11 @@ def timed(fn, repeats: int = 5):
 
 def write(name: str, payload: dict, table: str) -> None:
     RESULTS.mkdir(parents=True, exist_ok=True)
+    try:  # the load at the end as well as at the start: the machine is shared
+        payload["load_avg_1min_end"] = os.getloadavg()[0]
+        table = table.rstrip("\n") + f"\n\n1-min load average at the end: {payload['load_avg_1min_end']:.1f}.\n"
+    except OSError:
+        pass
     (RESULTS / f"{name}.json").write_text(json.dumps(payload, indent=2) + "\n")
     (RESULTS / f"{name}.md").write_text(table)
     print(table)

@@ -20,6 +20,9 @@
 
 from __future__ import annotations
 
+import dataclasses
+import importlib
+
 import equinox as eqx
 import diffrax
 import jax
@@ -28,13 +31,16 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float
 
+from . import _hotpath, _rosenbrock
 from ._validate import is_concrete
 from .inputs import Input, adapt_to_model
 from .models.base import PlantModel
 
 IMPLICIT = {"kvaerno3": diffrax.Kvaerno3, "kvaerno4": diffrax.Kvaerno4, "kvaerno5": diffrax.Kvaerno5}
 EXPLICIT = {"tsit5": diffrax.Tsit5, "dopri5": diffrax.Dopri5, "dopri8": diffrax.Dopri8}
-SOLVERS = {**IMPLICIT, **EXPLICIT}
+# Linearly implicit methods of `epcjax._rosenbrock` (one Jacobian per step, own loop; no root finder).
+ROSENBROCK = dict(_rosenbrock.TABLEAUS)
+SOLVERS = {**IMPLICIT, **EXPLICIT, **ROSENBROCK}
 ROOT_FINDERS = ("newton", "chord", "verychord")
 ADJOINTS = ("recursive", "forward", "direct")
 
@@ -47,7 +53,9 @@ class SolverConfig(eqx.Module):
     """How to solve.
 
     Attributes:
-        solver: one of `SOLVERS` (static); the implicit Kvaerno methods for M0 and M1.
+        solver: one of `SOLVERS` (static): the implicit Kvaerno methods, the explicit Tsit5/Dopri
+            (non-stiff M2), or the Rosenbrock methods ``"rodas5p"``/``"rodas4"`` (stiff M0/M1: one
+            Jacobian per step, `epcjax._rosenbrock`; ``root_finder`` does not apply to them).
         root_finder: ``"newton"`` (optimistix.Newton, re-linearised every iteration),
             ``"chord"`` (one Jacobian per step) or ``"verychord"`` (diffrax's default) (static).
         rtol, atol: step-control tolerances; ``atol`` in units of the model's state scale.
@@ -56,9 +64,15 @@ class SolverConfig(eqx.Module):
         max_steps: step budget (static), sized for the longest scenario.
         adjoint: ``"recursive"`` (reverse mode, checkpointed; the default), ``"forward"``
             (`diffrax.ForwardMode`, needed by ``jax.jacfwd``/``jvp``) or ``"direct"`` (static).
+        fixed_steps: 0 (adaptive, the default) or N > 0: N equal steps of a Rosenbrock
+            ``solver`` over [t0, t1], no error control (static). For short intervals with a
+            constant input, e.g. the 5 ms control steps of a sampled-data loop or an env on M2;
+            ``bench/throughput.py`` checks its error against the adaptive solve (M1: slow
+            convergence in v_pst, see docs/performance.md). Refused (ValueError) for M0, where
+            fixed Rosenbrock steps diverge (`epcjax._hotpath.FIXED_STEP_UNSAFE`).
     """
 
-    solver: str = eqx.field(static=True, default="kvaerno5")
+    solver: str = eqx.field(static=True, default="rodas5p")
     root_finder: str = eqx.field(static=True, default="newton")
     rtol: Float[Array, ""] = _leaf(1e-6)
     atol: Float[Array, ""] = _leaf(1e-6)
@@ -67,6 +81,7 @@ class SolverConfig(eqx.Module):
     dt0: Float[Array, ""] = _leaf(1e-6)
     max_steps: int = eqx.field(static=True, default=100_000)
     adjoint: str = eqx.field(static=True, default="recursive")
+    fixed_steps: int = eqx.field(static=True, default=0)
 
     def __check_init__(self):
         if self.solver not in SOLVERS:
@@ -82,6 +97,9 @@ class SolverConfig(eqx.Module):
                     raise ValueError(f"SolverConfig.{name} must be > 0, got {v}")
         if not self.max_steps > 0:
             raise ValueError(f"SolverConfig.max_steps must be > 0, got {self.max_steps}")
+        if self.fixed_steps < 0 or (self.fixed_steps > 0 and self.solver not in ROSENBROCK):
+            raise ValueError(f"SolverConfig.fixed_steps must be 0 or, with a Rosenbrock solver {sorted(ROSENBROCK)}, "
+                             f"> 0; got {self.fixed_steps} with {self.solver!r}")  # fmt: skip
 
 
 class SolveError(RuntimeError):
@@ -173,7 +191,50 @@ def _make_adjoint(config: SolverConfig):
     }[config.adjoint]
 
 
+def _solve_rosenbrock(model, inputs, y0, t0, t1, ts, config: SolverConfig) -> Trajectory:
+    """The Rosenbrock fast path (`epcjax._rosenbrock`), on the scaled state like the diffrax path."""
+    _hotpath.check_fixed_steps(model, config.fixed_steps)
+    scale = jnp.asarray(model.state_scale, dtype=float)
+    fast = _hotpath.prepare_model(model)
+
+    def step_rhs(t_start, t_stop):
+        held = _hotpath.hold(inputs, t_start)
+        inp = inputs if held is None else held
+
+        def f(t, z):
+            y = z * scale
+            return fast.vector_field(t, y, inp(t, y, fast)) / scale
+
+        return f
+
+    res = _rosenbrock.integrate(
+        step_rhs, y0 / scale, t0, t1, ts, inputs.jump_times(),
+        rtol=config.rtol, atol=config.atol, dt0=config.dt0, pcoeff=config.pcoeff, icoeff=config.icoeff,
+        max_steps=config.max_steps, kind="lax" if config.adjoint == "forward" else "checkpointed",
+        tableau=ROSENBROCK[config.solver], autonomous=_hotpath.time_independent(model, inputs),
+        fixed_steps=config.fixed_steps, sparsity=_hotpath.jacobian_sparsity(model),
+    )  # fmt: skip
+    return Trajectory(
+        t=ts,
+        y=res.ys * scale,
+        y_final=res.z_final * scale,
+        result_code=res.result,
+        t_reached=res.t_final,
+        num_steps=res.num_steps,
+        num_accepted=res.num_accepted,
+        num_rejected=res.num_rejected,
+        model_name=model.name,
+        state_names=model.state_names,
+    )
+
+
 def _solve_impl(model, inputs, y0, t0, t1, ts, config: SolverConfig, progress: bool, event=None):
+    if config.solver in ROSENBROCK:
+        if event is None and not progress and config.adjoint != "direct":
+            return _solve_rosenbrock(model, inputs, y0, t0, t1, ts, config)
+        # events (the hard-mode phases of epcjax.hybrid), progress bars and the direct adjoint
+        # are diffrax's: use its Kvaerno5 + Newton at the same tolerances there
+        config = dataclasses.replace(config, solver="kvaerno5", root_finder="newton", fixed_steps=0)
     scale = jnp.asarray(model.state_scale, dtype=float)
     controller = diffrax.PIDController(
         rtol=config.rtol, atol=config.atol, pcoeff=config.pcoeff, icoeff=config.icoeff
@@ -213,7 +274,90 @@ def _solve_impl(model, inputs, y0, t0, t1, ts, config: SolverConfig, progress: b
     )
 
 
-_solve_jit = eqx.filter_jit(_solve_impl)
+class _FilterJit:
+    """`equinox.filter_jit` semantics (arrays traced, everything else static and hashed), on a
+    ``jax.jit`` that takes compiler options: on the CPU the solve compiles with XLA's elemental
+    emitters (``xla_cpu_use_fusion_emitters=False``), which halves its compile time (M0 with
+    Rodas5P: 16 -> 9 s on the shared 2-core machine) at the same run time (bench/compile_time.py).
+    Inside an outer ``jit`` it inlines like any jitted function.
+
+    Fails safe: whether the call is top-level (JAX allows compiler options only there) is asked
+    of a private JAX function (``jax._src.core.trace_state_clean``); if that is missing or
+    raises, the options are not used. If JAX or XLA rejects the options anyway (a nested call
+    misclassified, an option a later XLA no longer knows), the call is repeated without them and
+    they are switched off for this object (``options_disabled``). tests/test_fastpath.py covers
+    all three paths."""
+
+    def __init__(self, fn, options: dict | None = None):
+        self.fn = fn
+        self.options = _CPU_COMPILER_OPTIONS if options is None else options
+        self.options_disabled = False
+        self._jitted = {}
+
+    def _get(self, top_level: bool = True):
+        # compiler options are only allowed on a top-level jit (not inside jit/vmap/grad traces)
+        use = top_level and not self.options_disabled and jax.default_backend() == "cpu" and bool(self.options)
+        key = (jax.default_backend(), use)
+        if key not in self._jitted:
+            opts = dict(self.options) if use else None
+
+            def call(dynamic, static):
+                treedef, static_leaves = static
+                leaves = [s if d is None else d for d, s in zip(dynamic, static_leaves)]
+                return self.fn(*jax.tree_util.tree_unflatten(treedef, leaves))
+
+            self._jitted[key] = jax.jit(call, static_argnums=(1,), compiler_options=opts)
+        return self._jitted[key]
+
+    @staticmethod
+    def _top_level() -> bool:
+        try:
+            module, name = _TRACE_STATE_CLEAN
+            return bool(getattr(importlib.import_module(module), name)())
+        except Exception:  # a private API: without it, never pass options
+            return False
+
+    @staticmethod
+    def _split(args):
+        leaves, treedef = jax.tree_util.tree_flatten(args)
+        arr = [eqx.is_array(x) for x in leaves]
+        dynamic = [x if a else None for x, a in zip(leaves, arr)]
+        static_leaves = tuple(None if a else x for x, a in zip(leaves, arr))
+        return dynamic, (treedef, static_leaves)
+
+    @staticmethod
+    def _rejects_options(exc: Exception) -> bool:
+        msg = str(exc)
+        return "compiler_options" in msg or "compile option" in msg
+
+    @property
+    def _cached(self):
+        return self._get()
+
+    def _run(self, method: str, args):
+        dynamic, static = self._split(args)
+        top = self._top_level()
+        fn = self._get(top)
+        try:
+            return getattr(fn, method)(dynamic, static) if method else fn(dynamic, static)
+        except Exception as exc:
+            if not (top and not self.options_disabled and self._rejects_options(exc)):
+                raise
+            self.options_disabled = True
+            fn = self._get(False)
+            return getattr(fn, method)(dynamic, static) if method else fn(dynamic, static)
+
+    def __call__(self, *args):
+        return self._run("", args)
+
+    def lower(self, *args):
+        return self._run("lower", args)
+
+
+_CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+# the private JAX function telling whether no trace is active (jit/vmap/grad): (module, name)
+_TRACE_STATE_CLEAN = ("jax._src.core", "trace_state_clean")
+_solve_jit = _FilterJit(_solve_impl)
 
 
 def _check_y0(model: PlantModel, y0) -> None:
@@ -269,7 +413,7 @@ def solve(
 
     Args:
         ts: output times (default: ``n_save`` equally spaced points on [t0, t1]).
-        config: `SolverConfig` (default: Kvaerno5 + Newton, rtol = atol = 1e-6).
+        config: `SolverConfig` (default: Rodas5P, rtol = atol = 1e-6; hard-mode M0 phases: Kvaerno5 + Newton).
         throw: raise `SolveError` on failure (only where values are concrete; inside
             ``jit``/``vmap`` inspect ``Trajectory.result_code`` instead).
         progress: show a tqdm progress bar (a separate compilation).

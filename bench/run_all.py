@@ -1,0 +1,237 @@
+"""Run every benchmark and write bench/results/SUMMARY.md (issue 6).
+
+    python bench/run_all.py [--quick | --full] [--skip NAME ...] [--summary-only]
+
+Runs, one after another in fresh processes (so that no two compete for the CPU): bench/solve.py
+(if present), work_precision.py, throughput.py, gradients.py, compile_time.py; each writes
+bench/results/<name>.json and .md. Then SUMMARY.md: the machine, the key numbers (medians,
+ratios) and each target of the issue marked met or not met. The default is a reduced form
+sized for the shared 2-core machine (M0 work precision on 1e-4..1e-8 with five methods, M0
+throughput to batch 256, env-like rollouts of 20 control steps, six compile-time entry points);
+``--full`` runs everything at the benchmarks' own defaults. ``--quick`` shrinks the runs (fewer
+rounds, M0 throughput to batch 16, env batch 64) for a smoke test; ``--summary-only`` rebuilds
+the summary from existing JSON files.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from _common import RESULTS
+
+HERE = Path(__file__).resolve().parent
+
+# The default run is the reduced form that fits this shared 2-core machine (about 25 min);
+# ``--full`` runs every benchmark at its own defaults (full tolerance grids, all M0 methods).
+M0_WP_METHODS = ["epcjax rodas5p", "diffrax kvaerno5+newton", "casadi cvodes", "casadi idas", "scipy LSODA"]
+BENCHES = {
+    "solve": ["--repeats", "3"],
+    "work_precision": ["--budget", "8", "--rounds", "3", "--m0-tols", "1e-4", "1e-5", "1e-6", "1e-7", "1e-8",
+                       "--m0-methods", *M0_WP_METHODS],
+    "throughput": ["--batches", "1", "16", "256", "4096", "--m0-max-batch", "256", "--budget", "30",
+                   "--env-batch", "1024", "--env-steps", "20"],
+    "gradients": ["--rounds", "3"],
+    "compile_time": ["--only", "M0 (default", "old default", "M1 (Rodas5P)", "M2, diffrax Tsit5", "jacfwd", "grad"],
+}
+FULL = {name: [] for name in BENCHES}
+QUICK = {
+    "solve": ["--repeats", "2"],
+    "work_precision": ["--budget", "5", "--rounds", "3", "--models", "m2", "m1"],
+    "throughput": ["--batches", "1", "16", "--m0-max-batch", "16", "--env-batch", "64", "--env-steps", "20"],
+    "gradients": ["--rounds", "2"],
+    "compile_time": ["--only", "default", "old default"],
+}
+
+
+def run(name: str, extra: list[str]) -> dict:
+    path = HERE / f"{name}.py"
+    if not path.exists():
+        return {"name": name, "skipped": "not present"}
+    t = time.perf_counter()
+    out = subprocess.run([sys.executable, str(path), *extra], cwd=HERE, capture_output=True, text=True)
+    wall = time.perf_counter() - t
+    (RESULTS / f"{name}.log").write_text(out.stdout + "\n--- stderr ---\n" + out.stderr[-20000:])
+    print(f"{name}: exit {out.returncode} in {wall:.0f} s", flush=True)
+    return {"name": name, "returncode": out.returncode, "wall_s": wall, "args": extra}
+
+
+def _load(name):
+    p = RESULTS / f"{name}.json"
+    return json.loads(p.read_text()) if p.exists() else None
+
+
+def _fmt(v, nd=3):
+    return "-" if v is None else f"{v:.{nd}g}"
+
+
+def summary(runs: list[dict]) -> str:
+    wp, tp, gr, ct, sv = (_load(n) for n in ("work_precision", "throughput", "gradients", "compile_time", "solve"))
+    mach = next((d["machine"] for d in (wp, tp, gr, ct, sv) if d), {})
+    L = ["# Benchmark summary (issue 6)", "",
+         f"Machine: {mach.get('cpu')}, {mach.get('cores')} cores **shared with other engineers' jobs** (1-min load "
+         f"averages at the start of each benchmark: " + ", ".join(
+             f"{n} {d['machine'].get('load_avg_1min'):.1f}" for n, d in
+             (("work_precision", wp), ("throughput", tp), ("gradients", gr), ("compile_time", ct), ("solve", sv)) if d)
+         + f"), jax {mach.get('jax')}, backend {mach.get('backend')}; {mach.get('date')}. Timings are medians of "
+         "repeated runs, measured round-robin in one process where they are compared; absolute times drift with "
+         "the load, the ratios are the result. Reproduce: `python bench/run_all.py`.", ""]  # fmt: skip
+    targets = []  # (target, measured, met)
+
+    # single run at matched accuracy
+    if wp:
+        L += ["## Single run at matched accuracy (`work_precision.json`, head-to-head)", "",
+              "| model | CVODES err @1e-6 | run | median [s] | error | time / fastest epcjax |", "|---|---|---|---|---|---|"]  # fmt: skip
+        for model, e in wp["models"].items():
+            h = e["head_to_head"]
+            for k, r in h.get("timings", {}).items():
+                L.append(f"| {model.upper()} | {h['cvodes_error_at_1e-6']:.1e} | {k} | {r['median_s']:.4f} | "
+                         f"{r['error']:.1e} | {r['ratio_to_epcjax']:.2f} |")  # fmt: skip
+        L.append("")
+        h = wp["models"].get("m0", {}).get("head_to_head", {})
+        if "timings" in h:
+            t = h["timings"]
+            ep = t[h["fastest_epcjax"]]["median_s"]
+            cv = t["casadi cvodes @1e-6"]["median_s"]
+            sp = t["scipy LSODA @1e-6"]["median_s"]
+            kv = t["diffrax kvaerno5+newton @1e-6"]["median_s"]
+            targets.append(("M0 single run at matched accuracy no slower than CVODES",
+                            f"epcjax {ep:.3f} s vs CVODES {cv:.3f} s (epcjax / CVODES = {ep / cv:.2f})", ep <= cv))
+            targets.append(("M0 single run >= 10x faster than scipy's best (LSODA)",
+                            f"LSODA {sp:.2f} s / epcjax {ep:.3f} s = {sp / ep:.1f}x", sp / ep >= 10))
+            targets.append(("(context) speed-up over the plain diffrax set-up (Kvaerno5 + Newton, rtol 1e-6; issue: ~20x needed)",
+                            f"{kv / ep:.1f}x", None))  # fmt: skip
+    # gradients
+    if gr:
+        t = gr["timings"]
+        s_t = t[gr.get("best_forward", "epcjax S(t), jacfwd, 6 params")]
+        g_t = t["epcjax reverse gradient (jax.grad)"]
+        c_t = t["casadi cvodes forward sens, final state"]
+        L += ["## Gradients, M0 (`gradients.json`)", "", "| run | median [s] | x own plain solve |", "|---|---|---|"]
+        for k, r in t.items():
+            L.append(f"| {k} | {r['median_s']:.3f} | {r['x_own_plain_solve']:.2f} |")
+        a = gr["sensitivity_agreement_at_t1"]
+        L += ["", f"S(t1) agreement: epcjax vs CVODES 1e-10 {a['epcjax_vs_cvodes_1e-10']:.1e} (CVODES 1e-6 vs 1e-10 "
+              f"{a['cvodes_1e-6_vs_cvodes_1e-10']:.1e}).", ""]  # fmt: skip
+        targets.append(("S(t) of M0, 6 params, faster than CVODES forward sensitivities",
+                        f"epcjax S(t) ({gr.get('best_forward', 'jacfwd')}) {s_t['median_s']:.2f} s vs CVODES final-state sens {c_t['median_s']:.2f} s",
+                        s_t["median_s"] < c_t["median_s"]))  # fmt: skip
+        targets.append(("S(t) <= 3x a plain solve", f"{s_t['x_own_plain_solve']:.2f}x", s_t["x_own_plain_solve"] <= 3))
+        targets.append(("reverse-mode gradient <= 4x a plain solve", f"{g_t['x_own_plain_solve']:.2f}x",
+                        g_t["x_own_plain_solve"] <= 4))  # fmt: skip
+    # throughput
+    if tp:
+        L += ["## Batch throughput (`throughput.json`)", "",
+              "| model | epcjax | batch | runs/s | x CVODES loop (runs/s) |", "|---|---|---|---|---|"]  # fmt: skip
+        for model, e in tp["models"].items():
+            for label, x in e["epcjax"].items():
+                for r in x["rows"]:
+                    L.append(f"| {model.upper()} | {label} @{x['tol']:g} | {r['batch']} | {r['runs_per_s']:.3g} | "
+                             f"{r['ratio_to_cvodes_loop']:.2f} ({e['cvodes_loop']['runs_per_s']:.3g}) |")  # fmt: skip
+        L.append("")
+        for model, b, need in (("m1", 4096, 10.0), ("m2", 4096, 10.0), ("m0", 256, 1.0)):
+            e = tp["models"].get(model)
+            rows = [(label, r) for label, x in (e or {}).get("epcjax", {}).items() for r in x["rows"] if r["batch"] == b]
+            name = (f"vmapped {model.upper()} at batch {b} >= 10x a CVODES loop" if need > 1
+                    else f"vmapped {model.upper()} at batch {b} faster than a CVODES loop")  # fmt: skip
+            if rows:
+                label, r = max(rows, key=lambda lr: lr[1]["ratio_to_cvodes_loop"])
+                targets.append((name, f"{label}: {r['ratio_to_cvodes_loop']:.2f}x", r["ratio_to_cvodes_loop"] >= need
+                                if need > 1 else r["ratio_to_cvodes_loop"] > 1))  # fmt: skip
+            else:
+                targets.append((name, "not measured in this run", None))
+        for model, e in tp.get("env_like", {}).items():
+            L += [f"Env-like {model.upper()} ({e['batch']} lanes, 5 ms control steps):", ""]
+            for r in e["rows"]:
+                what = f"fixed {r['substeps']} steps" if r["scheme"] == "fixed" else f"adaptive rtol {r['rtol']:g}"
+                L.append(f"- {what}: {r['plant_steps_per_s']:.3g} plant steps/s, max scaled error "
+                         f"{r['max_scaled_error']:.1e}, failed lane-steps {r['failures']}")  # fmt: skip
+            L.append("")
+        envs = [e for e in tp.get("env", []) if "error" not in e]
+        if envs:
+            L += ["Vectorised env (envs/core.py, vmapped `ClutchCore.step`):", ""]
+            for e in envs:
+                L.append(f"- Clutch{e['model'].upper()}-v0 {e['core'] or '(default)'}: batch {e['batch']}, "
+                         f"{e['env_steps_per_s']:.3g} env steps/s, truncated {e['truncated']}")  # fmt: skip
+            L.append("")
+        for model, need in (("m2", 1e5), ("m0", 1e4)):
+            name = f"vectorised env epcjax/Clutch{model.upper()}-v0 >= {need:.0e} env steps/s at batch 1024"
+            got = [e for e in envs if e["model"] == model and e["batch"] == 1024]
+            if got:
+                best = max(got, key=lambda e: e["env_steps_per_s"])
+                targets.append((name, f"{best['env_steps_per_s']:.3g} env steps/s ({best['core'] or 'default'})",
+                                best["env_steps_per_s"] >= need))  # fmt: skip
+            else:
+                e = tp.get("env_like", {}).get(model)
+                ok = [r for r in (e or {}).get("rows", []) if r["failures"] == 0 and r["max_scaled_error"] < 1e-3]
+                best = max(ok, key=lambda r: r["plant_steps_per_s"]) if ok else None
+                targets.append((name, "env not measured at batch 1024 in this run; plant-step ceiling: "
+                                + (f"{best['plant_steps_per_s']:.3g} plant steps/s at batch {e['batch']}" if best else "none"),
+                                None))  # fmt: skip
+    # compile
+    if ct:
+        L += ["## Compile time (`compile_time.json`)", "", "| entry point | first call [s] | compile estimate [s] |", "|---|---|---|"]
+        for r in ct["entries"]:
+            if "first_s" in r:
+                L.append(f"| {r['entry']} | {r['first_s']:.1f} | {r['compile_s']:.1f} |")
+        L.append("")
+        m0 = next((r for r in ct["entries"] if r["what"] == "solve:rodas5p:newton" and r["model"] == "m0" and "compile_s" in r), None)
+        if m0:
+            targets.append(("first-call compile of the M0 solve <= 10 s", f"{m0['compile_s']:.1f} s", m0["compile_s"] <= 10))
+    if sv:
+        L += ["## bench/solve.py (default configuration)", "", (RESULTS / "solve.md").read_text().strip(), ""]
+    L += ["## Targets", "", "| target | measured | status |", "|---|---|---|"]
+    for name, measured, met in targets:
+        status = "context" if met is None and name.startswith("(context)") else (
+            "not measured" if met is None else ("**met**" if met else "**NOT met**"))
+        L.append(f"| {name} | {measured} | {status} |")
+    notes = []
+    if wp and wp.get("m0_tols"):
+        notes.append("M0 work precision on a reduced grid for time: rtol " + ", ".join(f"{t:g}" for t in wp["m0_tols"])
+                     + " and the methods listed in work_precision.md (M2, M1: the full 1e-3..1e-9 grid).")
+    if tp:
+        notes.append("M0 throughput measured up to batch 256 (the target's size); M1/M2 up to 4096.")
+        if tp.get("env_machine"):
+            notes.append(f"Vectorised env re-measured separately (`throughput.py --env-only`, load "
+                         f"{tp['env_machine']['load_avg_1min']:.1f}, {tp['env_machine']['date']}).")
+        if "m0" in tp.get("env_like", {}):
+            notes.append("Fixed steps are refused for M0 (ValueError); its env-like rows are measured with the guard "
+                         "lifted, to show why (divergence on the valve contacts; docs/performance.md).")
+    if gr:
+        notes.append(f"Gradients measured at {gr['machine']['date']} (load {gr['machine']['load_avg_1min']:.1f}); the "
+                     "vmapped jax.jacfwd path is ~7x slower than the same six jvps in a lax.map (an open problem "
+                     "of the forward-mode tangent batching in the Rosenbrock loop).")
+    if notes:
+        L += ["", "Notes:", ""] + [f"- {n}" for n in notes]
+    if not runs:
+        L += ["", "Summary rebuilt from the JSON files (`--summary-only`); logs: bench/results/*.log."]
+    L += ["", "Runs: " + ", ".join(f"{r['name']} ({'skipped' if 'skipped' in r else 'exit ' + str(r.get('returncode'))}"
+                                    + (f", {r['wall_s']:.0f} s" if 'wall_s' in r else '') + ")" for r in runs), ""]  # fmt: skip
+    return "\n".join(L)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--full", action="store_true", help="every benchmark at its full defaults (hours here)")
+    ap.add_argument("--skip", nargs="*", default=[])
+    ap.add_argument("--summary-only", action="store_true")
+    args = ap.parse_args(argv)
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    runs = []
+    if not args.summary_only:
+        for name, extra in BENCHES.items():
+            if name in args.skip:
+                runs.append({"name": name, "skipped": "--skip"})
+                continue
+            runs.append(run(name, QUICK[name] if args.quick else FULL[name] if args.full else extra))
+    (RESULTS / "SUMMARY.md").write_text(summary(runs))
+    print((RESULTS / "SUMMARY.md").read_text())
+
+
+if __name__ == "__main__":
+    main()

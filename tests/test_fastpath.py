@@ -1,0 +1,206 @@
+"""The Rosenbrock fast path of `epcjax.solve` (issue 6): its exact rewrites of the model
+evaluation (`epcjax._hotpath`), the M0 Jacobian structure, derivatives and the fixed-step scheme."""
+
+from __future__ import annotations
+
+from typing import ClassVar
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import epcjax
+from epcjax import _hotpath
+from epcjax.characteristic import PchipTable
+from epcjax.models.base import PlantModel
+
+
+def _jit(fn):
+    """jax.jit with the compiler options `epcjax.solve` uses on the CPU (half the compile time)."""
+    from epcjax.solve import _CPU_COMPILER_OPTIONS
+
+    return jax.jit(fn, compiler_options=_CPU_COMPILER_OPTIONS if jax.default_backend() == "cpu" else None)
+
+
+def test_fast_pchip_is_the_table():
+    table = PchipTable.default()
+    x = jnp.concatenate([jnp.linspace(-5e-3, 30e-3, 701), table.x_knots])
+
+    def both(F):
+        t = PchipTable(table.x_knots, F, scale=1.3)
+        f = _hotpath.FastPchip.of(t)
+        slope = lambda c: jax.vmap(jax.grad(c.force))(x)  # noqa: E731
+        knots = lambda F, cls: jnp.sum(cls(PchipTable(table.x_knots, F, scale=1.3)).force(x[::50]))  # noqa: E731
+        g_table = jax.grad(lambda F: knots(F, lambda t: t))(F)
+        g_fast = jax.grad(lambda F: knots(F, _hotpath.FastPchip.of))(F)
+        return t.force(x), f.force(x), slope(t), slope(f), g_table, g_fast
+
+    a, b, sa, sb, g_table, g_fast = _jit(both)(table.F_knots)
+    assert float(jnp.max(jnp.abs(a - b))) < 1e-9
+    assert float(jnp.max(jnp.abs(sa - sb))) < 1e-6
+    assert np.allclose(g_fast, g_table, rtol=1e-10, atol=1e-10)
+
+
+def test_held_input_is_the_schedule():
+    sched = epcjax.get_scenario("clutching").duty
+    times = jnp.asarray(np.concatenate([np.asarray(sched.t_switch)[:15], np.linspace(0.0, 1.4, 57)]))
+    ivf = epcjax.IdealValveFlow(sched)
+    m2 = epcjax.make_model("m2")
+    y = jnp.asarray([3e5, 0.0, 0.0])
+
+    def both(times):
+        held = jax.vmap(lambda t: _hotpath.hold(sched, t)(t, None, None))(times)
+        flow = jax.vmap(lambda t: jnp.stack([_hotpath.hold(ivf, t)(t, y, m2), ivf(t, y, m2)]))(times)
+        return held, jax.vmap(sched.value_at)(times), flow
+
+    held, plain, flow = _jit(both)(times)
+    assert np.array_equal(np.asarray(held), np.asarray(plain))
+    assert np.array_equal(np.asarray(flow[:, 0]), np.asarray(flow[:, 1]))
+
+
+def test_m0_jacobian_structure():
+    """The hard-coded M0 pattern contains every nonzero of jacfwd at states across the bands,
+    and its colouring is valid (columns of one colour touch disjoint rows)."""
+    m0 = epcjax.make_model("m0")
+    sp = _hotpath.jacobian_sparsity(m0)
+    for c in range(sp.n_colors):
+        assert np.all(sp.pattern[:, sp.color == c].sum(axis=1) <= 1)
+    rng = np.random.default_rng(0)
+    scale = np.asarray(m0.state_scale)
+    Y = scale * rng.normal(size=(128, 16))
+    Y[:, 2:12:3] = np.where(rng.uniform(size=(128, 4)) > 0.5, rng.uniform(-2e-6, 2e-6, (128, 4)),
+                            rng.uniform(-2e-4, 1.2e-3, (128, 4)))  # fmt: skip
+    Y[:, 0:12:3] = np.abs(Y[:, 0:12:3]) * (rng.uniform(size=(128, 4)) > 0.2)  # currents >= 0, some 0
+    Y[:, 12] = np.abs(Y[:, 12]) + 1e-4
+    Y[:, 13] = 1e5 + 4 * np.abs(Y[:, 13])
+    Y[::3, 14] = rng.uniform(-1e-4, 1e-4, Y[::3].shape[0])  # inside the friction band
+    Y[:, 15] = rng.uniform(-2e-3, 0.026, 128)  # both piston stroke limits, positive volume
+    MD = rng.integers(0, 2, (128, 4)).astype(float)
+    J = _jit(jax.vmap(jax.jacfwd(lambda y, md: m0.vector_field(0.0, y, md))))(jnp.asarray(Y), jnp.asarray(MD))
+    outside = np.any(np.asarray(J) != 0, axis=0) & ~sp.pattern
+    assert np.all(np.isfinite(np.asarray(J)))
+    assert not outside.any(), [(m0.state_names[r], m0.state_names[c]) for r, c in np.argwhere(outside)]
+
+
+class _Linear(PlantModel):
+    """A stiff linear test plant y' = A(lam) y + b u with a closed-form solution."""
+
+    lam: jax.Array = None
+    params: None = None
+    smoothing: None = None
+
+    name: ClassVar[str] = "linear"
+    state_names: ClassVar[tuple[str, ...]] = ("a", "b")
+    input_kind: ClassVar[str] = "duty"
+    state_scale: ClassVar[np.ndarray] = np.array([1.0, 1.0])
+
+    def vector_field(self, t, y, u):
+        k1, k2 = self.lam[0], self.lam[1]
+        return jnp.stack([-k1 * y[0] + u[0], k1 * y[0] - k2 * y[1]])
+
+
+def _linear_exact(lam, t):
+    """y(t) from y(0) = (0, 0) with u = 1: a = (1 - e^{-k1 t})/k1, b from the convolution."""
+    k1, k2 = lam
+    a = (1 - np.exp(-k1 * t)) / k1
+    b = (1 - np.exp(-k2 * t)) / k2 - (np.exp(-k2 * t) - np.exp(-k1 * t)) / (k1 - k2)
+    return np.stack([a, b], -1)
+
+
+def test_derivatives_forward_and_reverse():
+    """jacfwd (forward adjoint) and jax.grad (the default checkpointed adjoint) through the
+    Rosenbrock solve against the exact sensitivities of a stiff linear plant (k1 = 2000/s)."""
+    lam0 = jnp.asarray([2000.0, 30.0])
+    u = epcjax.DutySchedule.constant([1.0, 0, 0, 0])
+    ts = jnp.linspace(0.0, 0.2, 21)
+
+    def traj(lam, adjoint):
+        cfg = epcjax.SolverConfig(solver="rodas5p", rtol=1e-9, atol=1e-9, adjoint=adjoint)
+        return epcjax.solve(_Linear(lam=lam), u, jnp.zeros(2), 0.2, ts=ts, config=cfg, throw=False).y
+
+    S, y = _jit(jax.jacfwd(lambda lam: (traj(lam, "forward"),) * 2, has_aux=True))(lam0)
+    S, y = np.asarray(S), np.asarray(y)
+    assert np.allclose(y, _linear_exact(np.asarray(lam0), np.asarray(ts)), rtol=1e-6, atol=1e-9)
+    eps = 1e-4
+    S_exact = np.stack([(_linear_exact(np.asarray(lam0) * (1 + eps * e), np.asarray(ts))
+                         - _linear_exact(np.asarray(lam0) * (1 - eps * e), np.asarray(ts))) / (2 * eps * float(lam0[k]))
+                        for k, e in enumerate(np.eye(2))], -1)  # fmt: skip
+    assert np.allclose(S, S_exact, rtol=1e-5, atol=1e-9 * np.abs(S_exact).max())
+    g = np.asarray(_jit(jax.grad(lambda lam: jnp.sum(traj(lam, "recursive")[:, 1])))(lam0))
+    assert np.allclose(g, S[:, 1, :].sum(axis=0), rtol=1e-6)
+
+
+def test_fixed_steps_match_adaptive_on_a_control_interval():
+    m2 = epcjax.make_model("m2")
+    y = jnp.asarray([3.2e5, 0.01, 8e-3])
+    u = epcjax.DutySchedule.constant([0, 0, 1, 0])
+    ref = epcjax.solve(m2, u, y, 0.205, t0=0.2, n_save=2, config=epcjax.SolverConfig(solver="rodas5p", rtol=1e-11,
+                                                                                       atol=1e-11))  # fmt: skip
+    tr = epcjax.solve(m2, u, y, 0.205, t0=0.2, n_save=2, config=epcjax.SolverConfig(solver="rodas5p", fixed_steps=4))
+    assert int(tr.num_steps) == 4
+    assert np.all(np.abs(np.asarray((tr.y_final - ref.y_final) / m2.state_scale)) < 1e-5)
+
+
+def test_rosenbrock_reports_failure_like_diffrax():
+    cfg = epcjax.SolverConfig(solver="rodas5p", max_steps=20)
+    tr = epcjax.simulate(epcjax.make_model("m2"), "clutching", n_save=11, config=cfg, throw=False)
+    assert int(tr.result_code) == 1 and int(tr.num_steps) == 20 and 0 < float(tr.t_reached) < 1.4
+    assert np.all(np.isinf(np.asarray(tr.y)[-1]))
+    with pytest.raises(epcjax.SolveError, match="maximum number of solver steps"):
+        epcjax.simulate(epcjax.make_model("m2"), "clutching", n_save=11, config=cfg)
+
+
+def test_bad_fixed_steps_rejected():
+    with pytest.raises(ValueError, match="fixed_steps"):
+        epcjax.SolverConfig(solver="kvaerno5", fixed_steps=4)
+    with pytest.raises(ValueError, match="fixed_steps"):
+        epcjax.SolverConfig(solver="rodas5p", fixed_steps=-1)
+    # M0: fixed Rosenbrock steps diverge on its valve contacts (epcjax._hotpath.FIXED_STEP_UNSAFE)
+    setup = epcjax.get_scenario("clutching").setup("m0")
+    with pytest.raises(ValueError, match="fixed_steps=4 is not supported for M0"):
+        epcjax.solve(epcjax.make_model("m0"), setup.inputs, setup.y0, 0.005, n_save=2,
+                     config=epcjax.SolverConfig(fixed_steps=4))  # fmt: skip
+
+
+class _Gain(eqx.Module):
+    k: jax.Array
+
+
+def _double(m, x):
+    return m.k * x
+
+
+def test_filter_jit_compiler_options_fail_safe(monkeypatch):
+    """`epcjax.solve._FilterJit` (compiler options through the private jax._src.core
+    trace_state_clean) gives the right result on every path: top level with options, nested in a
+    jit/vmap, without the private function, with that function misreporting a nested call as top
+    level, and with an option XLA does not know."""
+    import importlib
+
+    solve_mod = importlib.import_module("epcjax.solve")
+    _FilterJit = solve_mod._FilterJit
+
+    assert solve_mod._FilterJit._top_level()  # the private function exists in this JAX
+    m, x = _Gain(jnp.asarray(3.0)), jnp.arange(4.0)
+    f = _FilterJit(_double)
+    assert np.array_equal(f(m, x), 3.0 * x) and not f.options_disabled
+    assert (jax.default_backend(), True) in f._jitted  # the options jit was used at the top level
+    assert np.array_equal(jax.jit(lambda k: f(_Gain(k), x))(2.0), 2.0 * x)
+    assert np.array_equal(jax.vmap(lambda k: f(_Gain(k), x))(jnp.ones(2)), np.ones((2, 1)) * x)
+
+    monkeypatch.setattr(solve_mod, "_TRACE_STATE_CLEAN", ("jax._src.core", "no_such_function"))
+    g = _FilterJit(_double)  # the private API gone: no options, same result
+    assert np.array_equal(g(m, x), 3.0 * x) and (jax.default_backend(), True) not in g._jitted
+    monkeypatch.undo()
+
+    monkeypatch.setattr(_FilterJit, "_top_level", staticmethod(lambda: True))  # nested seen as top level
+    h = _FilterJit(_double)
+    assert np.array_equal(jax.jit(lambda k: h(_Gain(k), x))(2.0), 2.0 * x) and h.options_disabled
+    monkeypatch.undo()
+
+    bad = _FilterJit(_double, options={"xla_option_that_does_not_exist": True})
+    assert np.array_equal(bad(m, x), 3.0 * x) and bad.options_disabled
+    with pytest.raises(TypeError):  # errors of the function itself are not swallowed
+        _FilterJit(lambda m, x: m.k * x + "a")(m, x)
