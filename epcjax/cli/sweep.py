@@ -1,0 +1,119 @@
+"""``epcjax sweep``: one scenario over a grid or a list of parameter sets, vmapped and sharded."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from .sensitivity import add_solver_args, config_from
+
+
+def register(sub) -> None:
+    from ..scenarios import NAMES
+
+    p = sub.add_parser(
+        "sweep",
+        help="Run a scenario over a parameter grid or list (vmap, chunks on disk, sharded over all devices); "
+        "writes sweep.npz/json and plots.",
+        description="Grid axes: --grid NAME=lo:hi:n[:log] or NAME=v1,v2,... (repeatable; MODEL.md symbols). "
+        "Or --members FILE.json with a list of {name: value}. Finished chunks go to OUT/chunks/ as they "
+        "finish; rerunning the same command resumes. Failed members are listed with their reason in "
+        "OUT/sweep.json. Writes OUT/sweep.npz (y with dims [*axes, t, state]), OUT/sweep.json, "
+        "OUT/sweep.png (the final value of --plot-state over the grid) and OUT/trajectories.png.",
+    )
+    p.add_argument("--model", choices=("m0", "m1", "m2"), default="m2", help="model (default m2)")
+    p.add_argument("--scenario", choices=NAMES, default="m2-disengage-max", help="scenario (default m2-disengage-max)")
+    p.add_argument("--grid", action="append", default=[], metavar="NAME=SPEC", help="a grid axis (repeatable)")
+    p.add_argument("--members", default=None, help="JSON file: a list of {name: value} dicts")
+    p.add_argument("--t0", type=float, default=None, help="start of the part of the scenario [s]")
+    p.add_argument("--t1", type=float, default=None, help="end time [s] (default: the scenario's horizon)")
+    p.add_argument("--n-save", type=int, default=201, help="output grid points (default 201)")
+    p.add_argument("--chunk-size", type=int, default=256, help="members per vmapped call (default 256)")
+    p.add_argument("--sort-by", default=None, help="order members by this swept parameter (stiffness bucketing)")
+    p.add_argument("--no-resume", action="store_true", help="ignore and delete existing chunk files")
+    p.add_argument("--plot-state", default="x_pst", help="state whose final value is plotted (default x_pst)")
+    add_solver_args(p)
+    p.add_argument("--out", default="epcjax-out/sweep", help="output directory (default epcjax-out/sweep)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def _plots(res, out: Path, state: str) -> list[Path]:
+    import numpy as np
+
+    from ..plots import _plt
+
+    plt = _plt()
+    written = []
+    final = res.state(state)[..., -1]
+    final = np.where(res.ok, final, np.nan)
+    fig, ax = plt.subplots(figsize=(6.5, 4.6))
+    if len(res.axes) == 2 and res.axes[0] != "member":
+        a, b = res.axes
+        mesh = ax.pcolormesh(res.coords[b], res.coords[a], final, shading="nearest")
+        fig.colorbar(mesh, ax=ax, label=f"{state}(t1)")
+        ax.set_xlabel(b)
+        ax.set_ylabel(a)
+        bad = np.argwhere(~res.ok)
+        if bad.size:
+            ax.plot(res.coords[b][bad[:, 1]], res.coords[a][bad[:, 0]], "rx", label="failed")
+            ax.legend()
+    else:
+        flat = final.reshape(-1)
+        xs = np.asarray(res.coords[res.axes[0]]) if len(res.axes) == 1 else np.arange(flat.size)
+        ax.plot(xs if xs.size == flat.size else np.arange(flat.size), flat, "o-")
+        ax.set_xlabel(res.axes[0] if len(res.axes) == 1 else "member (flattened grid)")
+        ax.set_ylabel(f"{state}(t1)")
+        ax.grid(alpha=0.3)
+    ax.set_title(f"{res.meta['model'].upper()} {res.meta['scenario']}: {state} at t1")
+    fig.tight_layout()
+    fig.savefig(out / "sweep.png", dpi=120)
+    plt.close(fig)
+    written.append(out / "sweep.png")
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    ys = res.state(state).reshape(-1, res.t.size)
+    ok = res.ok.reshape(-1)
+    for k in range(min(ys.shape[0], 200)):
+        ax.plot(res.t, ys[k], lw=0.7, color="k" if ok[k] else "r", alpha=0.5)
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel(state)
+    ax.set_title(f"{min(ys.shape[0], 200)} of {ys.shape[0]} members (red: failed)")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out / "trajectories.png", dpi=120)
+    plt.close(fig)
+    written.append(out / "trajectories.png")
+    return written
+
+
+def run(args: argparse.Namespace) -> int:
+    import jax
+
+    from .. import make_model
+    from ..sweep import grid_from_spec, sweep
+
+    if bool(args.grid) == bool(args.members):
+        raise SystemExit("give --grid NAME=SPEC (one or more) or --members FILE.json")
+    grid = grid_from_spec(args.grid) if args.grid else None
+    members = json.loads(Path(args.members).read_text()) if args.members else None
+    model = make_model(args.model)
+    out = Path(args.out)
+    n = 1
+    for v in (grid or {}).values():
+        n *= len(v)
+    n = n if grid else len(members)
+    print(f"{args.model.upper()} {args.scenario}: {n} members on {len(jax.devices())} device(s) "
+          f"({', '.join(str(d) for d in jax.devices())}); chunks of {args.chunk_size}")  # fmt: skip
+    res = sweep(model, args.scenario, grid=grid, members=members, t0=args.t0, t1=args.t1, n_save=args.n_save,
+                config=config_from(args), chunk_size=args.chunk_size, out=out, resume=not args.no_resume,
+                sort_by=args.sort_by, progress=not args.no_progress)  # fmt: skip
+    written = [out / "sweep.npz", out / "sweep.json"] + _plots(res, out, args.plot_state)
+    m = res.meta
+    rate = m["chunks_computed"] * m["chunk"] / m["solve_wall_s"] if m["solve_wall_s"] > 0 else float("nan")
+    print(f"{res.result_code.size} members, {int((~res.ok).sum())} failed; {m['chunks_computed']} chunks solved, "
+          f"{m['chunks_loaded']} loaded; {m['solve_wall_s']:.2f} s solving (incl. compilation) = {rate:.1f} members/s")  # fmt: skip
+    for f in res.failed()[:10]:
+        print(f"  failed {f['values']}: {f['reason']} (t = {f['t_reached']:.4g} s)")
+    print("wrote " + ", ".join(str(p) for p in written))
+    return 0
