@@ -1,0 +1,16 @@
+"""``jit``: `jax.jit` with the CPU compiler options of `epcjax.solve` (XLA's elemental emitters
+instead of the fusion emitters: about half the compile time of the env step on the 2-core
+machine, the same run time; measured in docs/rl.md). Compile time dominates short runs here."""
+
+from __future__ import annotations
+
+import jax
+
+CPU_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+
+
+def jit(fn, **kw):
+    """`jax.jit(fn, **kw)` plus `CPU_OPTIONS` on the CPU backend."""
+    if jax.default_backend() == "cpu":
+        kw.setdefault("compiler_options", CPU_OPTIONS)
+    return jax.jit(fn, **kw)

@@ -1,0 +1,42 @@
+"""``epcjax benchmark-policies``: SMC3 vs the PPO and gradient-trained policies on M0."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "benchmark-policies",
+        help="Evaluate SMC3, a PPO and a gradient-trained policy on the Section 5.6 tests on M0 (Markdown + JSON + plots).",
+        description="Nominal plant plus held-out randomised plants; writes OUT/policies.json, OUT/policies.md and "
+        "OUT/policies-<test>.png. Expensive on a CPU: about 10 ms per M0 step and policy.",
+    )
+    p.add_argument("--ppo", default=None, help="PPO checkpoint directory")
+    p.add_argument("--apg", default=None, help="gradient-trained (APG) checkpoint directory")
+    p.add_argument("--extra", action="append", default=[], metavar="NAME=DIR", help="more checkpoints")
+    p.add_argument("--plants", type=int, default=4, help="held-out randomised plants (default 4)")
+    p.add_argument("--randomize", type=float, default=0.5, help="randomisation strength (default 0.5)")
+    p.add_argument("--noise", type=float, default=0.1, help="sensor noise factor on Table 2.7 (default 0.1)")
+    p.add_argument("--quick", action="store_true", help="first 3 s of each test only")
+    p.add_argument("--no-smc", action="store_true", help="leave out SMC3")
+    p.add_argument("--out", default="epcjax-out/policies", help="output directory (default epcjax-out/policies)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from training.benchmark import run_benchmark, table_markdown
+
+    ck = {"PPO": args.ppo, "APG": args.apg}
+    for e in args.extra:
+        if "=" not in e:
+            raise SystemExit(f"--extra takes NAME=DIR, got {e!r}")
+        k, v = e.split("=", 1)
+        ck[k] = v
+    res = run_benchmark(ck, out_dir=args.out, n_plants=args.plants, randomize=args.randomize, noise=args.noise,
+                        t_max=3.0 if args.quick else None, include_smc=not args.no_smc,
+                        progress=not args.no_progress)  # fmt: skip
+    print(table_markdown(res))
+    print(f"wrote {args.out}/policies.json, {args.out}/policies.md, {args.out}/policies-*.png")
+    return 0

@@ -1,0 +1,57 @@
+"""``epcjax evaluate CHECKPOINT``: a trained policy on the Section 5.6 tests (Table 5.1 indices)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "evaluate",
+        help="Evaluate a policy checkpoint on the Section 5.6 step and engagement tests (indices, chi, actuations, air).",
+        description="Runs the policy in the chosen env (default M0 with the dynamic decomposition) and writes "
+        "OUT/eval.json, OUT/eval.md and OUT/eval-<test>.png.",
+    )
+    p.add_argument("checkpoint", help="a checkpoint directory written by 'epcjax train' (policy.json + policy.npz)")
+    p.add_argument("--model", choices=("m0", "m1", "m2"), default="m0", help="plant to evaluate on (default m0)")
+    p.add_argument("--seeds", type=int, default=1, help="noise/plant draws (default 1)")
+    p.add_argument("--randomize", type=float, default=0.0, help="domain randomisation in [0, 1] (default 0)")
+    p.add_argument("--noise", type=float, default=0.0, help="sensor noise factor on Table 2.7 (default 0)")
+    p.add_argument("--quick", action="store_true", help="first 3 s of each test only")
+    p.add_argument("--out", default=None, help="output directory (default CHECKPOINT/eval)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    import jax
+
+    from envs.gym_env import build
+    from training.benchmark import _json, plots, table_markdown
+    from training.evaluate import ObsPolicy, evaluate_tests, summarize
+    from training.policy import load
+
+    pol, meta = load(args.checkpoint)
+    action = "sigma" if args.model == "m2" else "flow"
+    core, params = build(args.model, action=action, n_sub=5, randomize=args.randomize, noise=args.noise)
+    if pol.weights[0].shape[0] != core.obs_dim:
+        raise SystemExit(f"the policy expects {pol.weights[0].shape[0]} observations, the {args.model} env gives {core.obs_dim}")
+    keys = jax.random.split(jax.random.PRNGKey(0), args.seeds)
+    ev = evaluate_tests(core, params, ObsPolicy(pol), keys, t_max=3.0 if args.quick else None,
+                        progress=not args.no_progress, desc=meta.get("algo", "policy"))  # fmt: skip
+    out = Path(args.out) if args.out else Path(args.checkpoint) / "eval"
+    out.mkdir(parents=True, exist_ok=True)
+    name = meta.get("algo", "policy").upper()
+    res = {"settings": {"eval": {"randomize": args.randomize, "noise": args.noise, "members": args.seeds}},
+           "policies": {name: {"eval": {"summary": summarize(ev["members"]), "wall_s": ev["wall_s"]}}}}  # fmt: skip
+    (out / "eval.json").write_text(json.dumps(res, indent=2, default=_json))
+    (out / "eval.md").write_text(table_markdown(res))
+    pngs = plots({name: ev["logs"]}, out)
+    s = res["policies"][name]["eval"]["summary"]
+    print(f"chi {s['chi']['mean']}, actuations {s['actuations']['mean']}, air {s['air_kg']['mean']} kg, "
+          f"all spec entries met: {100 * s['all_spec_fraction']:.0f} %")
+    print(f"wrote {out / 'eval.json'}, {out / 'eval.md'}, " + ", ".join(str(p) for p in pngs))
+    return 0

@@ -1,0 +1,67 @@
+"""``epcjax train``: PPO (rejax) or gradient-based BPTT training of a valve policy."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "train",
+        help="Train a valve policy on a clutch env: PPO (rejax) or BPTT through the differentiable plant (APG).",
+        description="Writes OUT/log.csv, OUT/checkpoint/ (last policy), OUT/best/ (best evaluation), "
+        "OUT/train.json and OUT/learning_curve.png. Needs the 'rl' extra for --algo ppo.",
+    )
+    p.add_argument("--env", default="epcjax/ClutchM1-v0",
+                   help="env id: epcjax/ClutchM1-v0 (default), epcjax/ClutchM2-v0, epcjax/ClutchM0-v0 (slow)")  # fmt: skip
+    p.add_argument("--algo", choices=("ppo", "apg"), default="ppo", help="ppo (rejax) or apg (BPTT, M2/M1)")
+    p.add_argument("--steps", type=int, default=1_000_000, help="PPO: total env steps (default 1e6)")
+    p.add_argument("--iterations", type=int, default=300, help="APG: optimiser steps (default 300)")
+    p.add_argument("--num-envs", type=int, default=32, help="parallel envs (PPO) / batch (APG) (default 32)")
+    p.add_argument("--horizon", type=int, default=50, help="APG: BPTT window in 5 ms steps (default 50)")
+    p.add_argument("--lr", type=float, default=None, help="learning rate (default 3e-4 PPO, 1e-3 APG)")
+    p.add_argument("--randomize", type=float, default=0.0,
+                   help="domain randomisation in [0, 1] of V_d, the clutch characteristic scale, friction, IC2 (default 0)")
+    p.add_argument("--noise", type=float, default=0.0, help="sensor noise factor on Table 2.7 (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
+    p.add_argument("--out", default="epcjax-out/train", help="output directory (default epcjax-out/train)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    out = Path(args.out)
+    model = args.env.lower().split("clutch")[-1][:2] if "clutch" in args.env.lower() else args.env.lower()
+    if model not in ("m0", "m1", "m2"):
+        raise SystemExit(f"--env must be epcjax/ClutchM0-v0, epcjax/ClutchM1-v0 or epcjax/ClutchM2-v0, got {args.env!r}")
+    if args.algo == "ppo":
+        try:
+            from training.ppo import train_ppo
+        except ImportError as err:
+            raise SystemExit(f"PPO needs the 'rl' extra (pip install -e '.[rl]'): {err}") from None
+        from training.ppo import train_config
+
+        kw = {} if args.lr is None else {"learning_rate": args.lr}
+        env_kw = dict(train_config(model), randomize=args.randomize, noise=args.noise)
+        res = train_ppo(args.env, out_dir=out, total_timesteps=args.steps, seed=args.seed, num_envs=args.num_envs,
+                        progress=not args.no_progress, env_kwargs=env_kw, **kw)  # fmt: skip
+    else:
+        from training.apg import train_apg
+
+        if model == "m0":
+            raise SystemExit("--algo apg trains on the smooth plants M2 or M1 (M0's on/off valves have no useful gradient)")
+        from training.apg import env_config
+
+        env_kw = dict(env_config(model), randomize=args.randomize, noise=args.noise)
+        res = train_apg(model, out_dir=out, env_kwargs=env_kw, iterations=args.iterations, batch=args.num_envs, horizon=args.horizon,
+                        lr=1e-3 if args.lr is None else args.lr, seed=args.seed, progress=not args.no_progress)  # fmt: skip
+    from training.plots import learning_curve
+
+    png = learning_curve(res["log"], out / "learning_curve.png", title=f"{args.algo.upper()} on {args.env}")
+    print(json.dumps({"final_return": res["final_return"], "best_return": res["best_return"], "wall_s": res["wall_s"],
+                      "compile_s": res["compile_s"]}, indent=1))  # fmt: skip
+    print(f"wrote {out}/log.csv, {out}/checkpoint, {out}/best, {out}/train.json, {png}")
+    return 0

@@ -1,0 +1,39 @@
+"""`gymnasium.utils.env_checker.check_env` on all three ids (M0 compiles its step once here)."""
+
+from __future__ import annotations
+
+import gymnasium
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+
+def test_check_env_m2(m2_env):
+    check_env(m2_env, skip_render_check=False)
+
+
+def test_check_env_m1(m1_env):
+    check_env(m1_env)
+
+
+@pytest.mark.slow
+def test_check_env_m0_and_one_step_of_physics():
+    env = gymnasium.make("epcjax/ClutchM0-v0", action="discrete", episode_steps=5).unwrapped
+    assert env.action_space.n == 7
+    check_env(env)
+    obs, _ = env.reset(seed=3)
+    obs, r, te, tr, info = env.step(3)  # combination 3 of Fig. 5.8: both load valves open for 5 ms
+    assert not info["failure"]
+    assert info["actuations"] == 2 and info["air_kg"] > 0
+    assert np.all(np.isfinite(obs)) and np.isfinite(r)
+
+
+def test_render_rgb_array_shows_the_recent_trajectory(m2_env):
+    env = m2_env
+    env.reset(seed=1)
+    for k in range(6):
+        env.step(np.array([0.8 if k < 3 else -0.5], np.float32))
+    img = env.render()
+    assert img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 3
+    assert img.shape[0] > 100 and img.shape[1] > 100
+    assert len(np.unique(img.reshape(-1, 3), axis=0)) > 10  # lines and labels, not a blank canvas

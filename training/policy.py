@@ -1,0 +1,148 @@
+"""Policies as plain pytrees, and their checkpoints (one format for PPO and the gradient path).
+
+`MLPPolicy` is an `equinox.Module`: weights and biases of a multilayer perceptron, the
+observation normalisation, the activation and the output squashing. PPO's flax actor (its mean)
+and the gradient-trained policy both become one, so `training.evaluate` runs either the same
+way. A checkpoint is a directory with ``policy.npz`` (the arrays) and ``policy.json`` (the
+metadata: algorithm, env id and keywords, training record).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+ACTIVATIONS = {"tanh": jnp.tanh, "relu": jax.nn.relu, "swish": jax.nn.swish, "elu": jax.nn.elu}
+
+
+class MLPPolicy(eqx.Module):
+    """a = squash(W_L act(... act(W_1 (obs - mean)/std + b_1) ...) + b_L).
+
+    Attributes:
+        weights, biases: per layer, W (n_in, n_out) and b (n_out,).
+        obs_mean, obs_std: observation normalisation (obs units).
+        activation: hidden activation name (`ACTIVATIONS`), static.
+        squash: ``"clip"`` (clip to the action box), ``"tanh"`` (smooth, to [-1, 1]),
+            ``"sigmoid"`` (to [0, 1]) or ``"argmax"`` (discrete), static.
+        low, high: the action box (for ``"clip"``), static tuples.
+    """
+
+    weights: list
+    biases: list
+    obs_mean: Float[Array, " o"]
+    obs_std: Float[Array, " o"]
+    activation: str = eqx.field(static=True, default="tanh")
+    squash: str = eqx.field(static=True, default="clip")
+    low: tuple = eqx.field(static=True, default=(-1.0,))
+    high: tuple = eqx.field(static=True, default=(1.0,))
+
+    def raw(self, obs) -> Array:
+        h = (jnp.asarray(obs, float) - self.obs_mean) / self.obs_std
+        act = ACTIVATIONS[self.activation]
+        n = len(self.weights)
+        for i, (W, b) in enumerate(zip(self.weights, self.biases)):
+            h = h @ W + b
+            if i < n - 1:
+                h = act(h)
+        return h
+
+    def __call__(self, obs) -> Array:
+        out = self.raw(obs)
+        if self.squash == "argmax":
+            return jnp.argmax(out, axis=-1)
+        if self.squash == "tanh":
+            return jnp.tanh(out)
+        if self.squash == "sigmoid":
+            return jax.nn.sigmoid(out)
+        return jnp.clip(out, jnp.asarray(self.low), jnp.asarray(self.high))
+
+    @classmethod
+    def init(cls, key, obs_dim: int, act_dim: int, hidden=(64, 64), activation="tanh", squash="tanh",
+             low=(-1.0,), high=(1.0,), out_scale: float = 0.01, obs_mean=None, obs_std=None) -> "MLPPolicy":  # fmt: skip
+        """Glorot-uniform hidden layers, a small last layer (``out_scale``) so that the initial
+        policy is near zero."""
+        sizes = [obs_dim, *hidden, act_dim]
+        keys = jax.random.split(key, len(sizes) - 1)
+        Ws, bs = [], []
+        for i, k in enumerate(keys):
+            lim = np.sqrt(6.0 / (sizes[i] + sizes[i + 1]))
+            W = jax.random.uniform(k, (sizes[i], sizes[i + 1]), minval=-lim, maxval=lim)
+            if i == len(keys) - 1:
+                W = W * out_scale
+            Ws.append(W)
+            bs.append(jnp.zeros(sizes[i + 1]))
+        m = jnp.zeros(obs_dim) if obs_mean is None else jnp.asarray(obs_mean, float)
+        s = jnp.ones(obs_dim) if obs_std is None else jnp.asarray(obs_std, float)
+        return cls(Ws, bs, m, s, activation, squash, tuple(float(v) for v in low), tuple(float(v) for v in high))
+
+
+def from_rejax_ppo(algo, train_state) -> MLPPolicy:
+    """The mean of rejax PPO's Gaussian (or the argmax of its categorical) actor as an
+    `MLPPolicy` (with rejax's running observation normalisation, if it was on)."""
+    p = jax.device_get(train_state.actor_ts.params)["params"]
+    feats = p["features"]
+    names = sorted(feats, key=lambda s: int(s.split("_")[-1]))
+    Ws = [jnp.asarray(feats[n]["kernel"], float) for n in names]
+    bs = [jnp.asarray(feats[n]["bias"], float) for n in names]
+    head = p["action_logits"] if "action_logits" in p else p["action_mean"]
+    Ws.append(jnp.asarray(head["kernel"], float))
+    bs.append(jnp.asarray(head["bias"], float))
+    obs_dim = Ws[0].shape[0]
+    if getattr(algo, "normalize_observations", False):
+        rms = train_state.obs_rms_state
+        mean = jnp.asarray(rms.mean, float)
+        std = jnp.sqrt(jnp.asarray(rms.var, float) + 1e-8)
+    else:
+        mean, std = jnp.zeros(obs_dim), jnp.ones(obs_dim)
+    act_name = getattr(algo.actor.activation, "__name__", "swish")
+    space = algo.env.action_space(algo.env_params)
+    if hasattr(space, "n"):
+        return MLPPolicy(Ws, bs, mean, std, act_name, "argmax")
+    low = tuple(np.asarray(space.low, float).reshape(-1).tolist())
+    high = tuple(np.asarray(space.high, float).reshape(-1).tolist())
+    return MLPPolicy(Ws, bs, mean, std, act_name, "clip", low, high)
+
+
+def save(policy: MLPPolicy, path, meta: dict[str, Any]) -> Path:
+    """Write ``path/policy.npz`` and ``path/policy.json``; returns the directory."""
+    d = Path(path)
+    d.mkdir(parents=True, exist_ok=True)
+    arrays = {f"W{i}": np.asarray(W) for i, W in enumerate(policy.weights)}
+    arrays.update({f"b{i}": np.asarray(b) for i, b in enumerate(policy.biases)})
+    np.savez(d / "policy.npz", obs_mean=np.asarray(policy.obs_mean), obs_std=np.asarray(policy.obs_std), **arrays)
+    m = dict(meta)
+    m["policy"] = {"n_layers": len(policy.weights), "activation": policy.activation, "squash": policy.squash,
+                   "low": list(policy.low), "high": list(policy.high)}  # fmt: skip
+    (d / "policy.json").write_text(json.dumps(m, indent=2, default=_json_default))
+    return d
+
+
+def load(path) -> tuple[MLPPolicy, dict]:
+    """``(policy, meta)`` from a checkpoint directory (or its ``policy.json``/``policy.npz``)."""
+    d = Path(path)
+    if d.is_file():
+        d = d.parent
+    if not (d / "policy.json").exists():
+        raise FileNotFoundError(f"no checkpoint at {d} (expected policy.json and policy.npz)")
+    meta = json.loads((d / "policy.json").read_text())
+    z = np.load(d / "policy.npz")
+    n = meta["policy"]["n_layers"]
+    pol = MLPPolicy([jnp.asarray(z[f"W{i}"]) for i in range(n)], [jnp.asarray(z[f"b{i}"]) for i in range(n)],
+                    jnp.asarray(z["obs_mean"]), jnp.asarray(z["obs_std"]), meta["policy"]["activation"],
+                    meta["policy"]["squash"], tuple(meta["policy"]["low"]), tuple(meta["policy"]["high"]))  # fmt: skip
+    return pol, meta
+
+
+def _json_default(o):
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)

@@ -1,0 +1,178 @@
+"""PPO with rejax (a maintained pure-JAX RL library) on the vmapped env core.
+
+rejax's PPO (`rejax.PPO`: clipped surrogate, GAE, minibatch epochs, observation and reward
+normalisation) runs fully jitted on `envs.gymnax_adapter.GymnaxClutch`, i.e. on
+``jax.vmap(ClutchCore.step)``. `train_ppo` runs it in jitted chunks of ``chunk_steps`` env steps
+(one compilation, reused) so that the host can show a progress bar, write a CSV log row, run a
+deterministic evaluation and save a checkpoint after every chunk.
+
+Evaluation after each chunk: the deterministic policy (the Gaussian's mean, clipped) on
+``eval_episodes`` held-out episodes of the training family (fixed seeds), mean return
+(``eval_episodes=0``: none, NaN in the log, ``best/`` is the last chunk).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+PPO_DEFAULTS = dict(
+    num_envs=32, num_steps=128, num_epochs=4, num_minibatches=8, learning_rate=3e-4, gamma=0.99, gae_lambda=0.95,
+    clip_eps=0.2, ent_coef=0.0, vf_coef=0.5, max_grad_norm=0.5, normalize_observations=True, normalize_rewards=True,
+)  # fmt: skip
+# M1 training env: "flow" action (the agent is the position controller, the dynamic decomposition
+# allocates, as for SMC3), proportional ideal valves and 4 fixed Rodas5P steps per interval
+# (docs/rl.md: 2.8 um max deviation from the adaptive solve over 0.5 s).
+TRAIN_ENV_M1 = dict(action="flow", pwm=False, length_jitter=100, x0_jitter=1e-3)
+
+
+def train_config(model: str = "m1") -> dict:
+    """The env keywords `train_ppo` uses by default for ``model``."""
+    from epcjax.solve import SOLVERS, SolverConfig
+
+    if model == "m2":
+        return dict(action="sigma", integrator="rk4", length_jitter=100, x0_jitter=1e-3)
+    kw = dict(TRAIN_ENV_M1)
+    if model == "m0":
+        kw["pwm"] = True
+        return kw
+    if "rodas5p" in SOLVERS:
+        try:
+            kw["config"] = SolverConfig(solver="rodas5p", fixed_steps=4)
+        except TypeError:  # a solve.py without fixed steps: the adaptive default
+            pass
+    return kw
+
+
+def _deterministic_act(algo, ts):
+    discrete = algo.discrete
+
+    def act(obs, rng):
+        if getattr(algo, "normalize_observations", False):
+            obs = algo.normalize_obs(ts.obs_rms_state, obs)
+        obs = jnp.expand_dims(obs, 0)
+        if discrete:
+            logits = algo.actor.apply(ts.actor_ts.params, obs, method=lambda m, o: m.action_logits(m.features(o)))
+            return jnp.squeeze(jnp.argmax(logits, axis=-1))
+        mean = algo.actor.apply(ts.actor_ts.params, obs, method=lambda m, o: m.action_mean(m.features(o)))
+        low, high = algo.env.action_space(algo.env_params).low, algo.env.action_space(algo.env_params).high
+        return jnp.squeeze(jnp.clip(mean, low, high), 0)
+
+    return act
+
+
+def train_ppo(env_id: str = "epcjax/ClutchM1-v0", out_dir=None, total_timesteps: int = 1_000_000,
+              chunk_steps: int | None = None, seed: int = 0, env_kwargs: dict | None = None,
+              eval_episodes: int = 8, hidden=(64, 64), activation: str = "tanh", progress: bool = True,
+              **ppo_kw) -> dict:  # fmt: skip
+    """Train PPO; returns ``{"policy", "log", "wall_s", "compile_s", ...}`` and, with
+    ``out_dir``, writes ``log.csv``, ``checkpoint/`` (last), ``best/`` (best evaluation) and
+    ``train.json``."""
+    from rejax import PPO
+    from rejax.evaluate import evaluate
+    from tqdm.auto import tqdm
+
+    from envs.gymnax_adapter import make_gymnax
+
+    from .policy import from_rejax_ppo, save
+
+    model = env_id.lower().split("clutch")[-1][:2] if "clutch" in env_id.lower() else env_id.lower()
+    env_kwargs = train_config(model) if env_kwargs is None else dict(env_kwargs)
+    cfg = dict(PPO_DEFAULTS)
+    cfg.update(ppo_kw)
+    it_steps = cfg["num_envs"] * cfg["num_steps"]
+    chunk_steps = max(it_steps, (chunk_steps or 8 * it_steps) // it_steps * it_steps)
+    n_chunks = max(1, int(np.ceil(total_timesteps / chunk_steps)))
+    env, params = make_gymnax(env_id, **env_kwargs)
+    max_steps = int(np.asarray(params.max_steps))
+    eval_params = params.replace(length_jitter=0)
+
+    algo = PPO.create(env=env, env_params=params, total_timesteps=chunk_steps, eval_freq=chunk_steps,
+                      skip_initial_evaluation=True, agent_kwargs={"hidden_layer_sizes": tuple(hidden),
+                                                                  "activation": activation}, **cfg)  # fmt: skip
+    eval_key = jax.random.PRNGKey(10_000 + seed)
+
+    def eval_cb(a, ts, rng):
+        if eval_episodes == 0:  # no evaluation (a smaller program: quicker to compile)
+            return jnp.full((1,), jnp.nan)
+        lengths, returns = evaluate(_deterministic_act(a, ts), eval_key, a.env, eval_params, eval_episodes, max_steps)
+        return returns
+
+    algo = algo.replace(eval_callback=eval_cb)
+    from envs._jit import jit
+
+    train = jit(lambda ts: algo.train(train_state=ts))
+    # strong (not weak) dtypes, float64 running statistics: train() returns the same types, so
+    # the chunks share one compilation
+    ts = _float64_rms(_strong(algo.init_state(jax.random.PRNGKey(seed))))
+    out = Path(out_dir) if out_dir is not None else None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+    log = []
+    meta = {"algo": "ppo", "library": "rejax", "env_id": env_id, "env_kwargs": _jsonable(env_kwargs), "seed": seed,
+            "ppo": cfg, "hidden": list(hidden), "activation": activation, "total_timesteps": n_chunks * chunk_steps}  # fmt: skip
+    best = -np.inf
+    start = time.perf_counter()
+    compile_s = None
+    with tqdm(total=n_chunks * chunk_steps, desc=f"PPO {env_id}", unit="step", disable=not progress) as bar:
+        for c in range(n_chunks):
+            t0 = time.perf_counter()
+            ts, ev = train(ts)
+            ret = np.asarray(ev).reshape(-1)
+            dt = time.perf_counter() - t0
+            if compile_s is None:
+                compile_s = dt
+            row = {"chunk": c, "env_steps": (c + 1) * chunk_steps, "wall_s": time.perf_counter() - start,
+                   "chunk_s": dt, "eval_return_mean": float(np.mean(ret)), "eval_return_std": float(np.std(ret))}  # fmt: skip
+            log.append(row)
+            bar.update(chunk_steps)
+            bar.set_postfix(ret=f"{row['eval_return_mean']:.2f}")
+            if out is not None:
+                _write_csv(out / "log.csv", log)
+                pol = from_rejax_ppo(algo, ts)
+                save(pol, out / "checkpoint", dict(meta, log=log))
+                if row["eval_return_mean"] > best or (c == n_chunks - 1 and best == -np.inf):
+                    best = row["eval_return_mean"]
+                    save(pol, out / "best", dict(meta, log=log, best_chunk=c))
+            if np.isfinite(row["eval_return_mean"]):
+                best = max(best, row["eval_return_mean"])
+    wall = time.perf_counter() - start
+    policy = from_rejax_ppo(algo, ts)
+    result = {"policy": policy, "log": log, "wall_s": wall, "compile_s": compile_s, "meta": meta,
+              "final_return": log[-1]["eval_return_mean"], "best_return": best}  # fmt: skip
+    if out is not None:
+        (out / "train.json").write_text(json.dumps({k: v for k, v in result.items() if k != "policy"}, indent=2,
+                                                   default=str))  # fmt: skip
+    return result
+
+
+def _strong(tree):
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=jnp.result_type(x)), tree)
+
+
+def _float64_rms(ts):
+    """rejax creates its running mean/variance states in float32; epcjax runs JAX in float64,
+    where their updates come out float64 and the scan carry would change dtype: start them in
+    float64."""
+    f64 = lambda x: jnp.asarray(x, jnp.float64)  # noqa: E731  (rejax starts some of them as Python ints)
+    for name in ("obs_rms_state", "rew_rms_state"):
+        if hasattr(ts, name):
+            ts = ts.replace(**{name: jax.tree_util.tree_map(f64, getattr(ts, name))})
+    return ts
+
+
+def _jsonable(kw: dict) -> dict:
+    return {k: (v if isinstance(v, (int, float, str, bool, type(None))) else repr(v)) for k, v in kw.items()}
+
+
+def _write_csv(path: Path, rows: list[dict]) -> None:
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
