@@ -2,10 +2,11 @@
 
     python bench/solve.py [--repeats 5]
 
-Side by side in one process: for each model the first call (compilation + run) and the median
-of repeated calls, the solver's step counts and the real-time factor wall / simulated time (the
-thesis: 35.8, 12.6, 8.6 for M0, M1, M2 with MATLAB ode15s at rtol 1e-8). Writes
-bench/results/solve.json and bench/results/solve.md.
+Side by side in one process: for each model and solver configuration (the default Rodas5P at
+rtol 1e-6, Kvaerno5 + Newton at 1e-6, and Rodas5P at the thesis' rtol 1e-8) the first call
+(compilation + run), the median of repeated calls, the solver's step counts and the real-time
+factor wall / simulated time (the thesis: 35.8, 12.6, 8.6 for M0, M1, M2 with MATLAB ode15s at
+rtol 1e-8, on a 2015 PC). Writes bench/results/solve.json and bench/results/solve.md.
 """
 
 from __future__ import annotations
@@ -16,39 +17,41 @@ import epcjax
 from _common import machine, timed, write
 
 THESIS_RTF = {"m0": 35.8, "m1": 12.6, "m2": 8.6}
+CONFIGS = (("rodas5p", 1e-6), ("kvaerno5", 1e-6), ("rodas5p", 1e-8))
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--rtol", type=float, default=1e-6)
     args = ap.parse_args()
-    cfg = epcjax.SolverConfig(rtol=args.rtol, atol=args.rtol)
-    rows = {}
+    rows = []
     for name in ("m0", "m1", "m2"):
         model = epcjax.make_model(name)
+        for solver, rtol in CONFIGS:
+            cfg = epcjax.SolverConfig(solver=solver, rtol=rtol, atol=rtol)
 
-        def run():
-            tr = epcjax.simulate(model, "clutching", n_save=1401, config=cfg)
-            tr.y.block_until_ready()
-            return tr
+            def run():
+                tr = epcjax.simulate(model, "clutching", n_save=1401, config=cfg)
+                tr.y.block_until_ready()
+                return tr
 
-        first, median, tr = timed(run, args.repeats)
-        t1 = float(tr.t[-1])
-        rows[name] = {"first_call_s": first, "compile_s_est": first - median, "median_s": median,
-                      "steps": int(tr.num_steps), "accepted": int(tr.num_accepted), "rejected": int(tr.num_rejected),
-                      "real_time_factor": median / t1, "thesis_real_time_factor": THESIS_RTF[name]}  # fmt: skip
-    payload = {"machine": machine(), "scenario": "clutching", "solver": cfg.solver, "root_finder": cfg.root_finder,
-               "rtol": args.rtol, "atol": args.rtol, "repeats": args.repeats, "models": rows}  # fmt: skip
+            first, median, tr = timed(run, args.repeats)
+            t1 = float(tr.t[-1])
+            rows.append({"model": name, "solver": solver, "rtol": rtol, "first_call_s": first,
+                         "compile_s_est": first - median, "median_s": median, "steps": int(tr.num_steps),
+                         "accepted": int(tr.num_accepted), "rejected": int(tr.num_rejected),
+                         "real_time_factor": median / t1, "thesis_real_time_factor": THESIS_RTF[name]})  # fmt: skip
+            print(rows[-1], flush=True)
+    payload = {"machine": machine(), "scenario": "clutching", "atol": "= rtol (scaled states)",
+               "repeats": args.repeats, "runs": rows}  # fmt: skip
     m = payload["machine"]
-    lines = [f"Solve benchmark, `clutching` (1.4 s), {cfg.solver} + {cfg.root_finder}, rtol = atol = {args.rtol} "
-             f"(scaled states); median of {args.repeats}; {m['cpu']}, {m['cores']} cores, jax {m['jax']}, "
-             f"load {m['load_avg_1min']}, {m['date']}.", "",
-             "| model | first call [s] | median [s] | steps (rejected) | real-time factor | thesis RTF (ode15s, rtol 1e-8) |",
-             "|---|---|---|---|---|---|"]  # fmt: skip
-    for name, r in rows.items():
-        lines.append(f"| {name.upper()} | {r['first_call_s']:.1f} | {r['median_s']:.3f} | {r['steps']} ({r['rejected']}) "
-                     f"| {r['real_time_factor']:.2f} | {r['thesis_real_time_factor']} |")  # fmt: skip
+    lines = [f"Solve benchmark, `clutching` (1.4 s), rtol = atol (scaled states); median of {args.repeats}; "
+             f"{m['cpu']}, {m['cores']} cores, jax {m['jax']}, load {m['load_avg_1min']}, {m['date']}.", "",
+             "| model | solver | rtol | first call [s] | median [s] | steps (rejected) | real-time factor | thesis RTF (ode15s, rtol 1e-8) |",
+             "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for r in rows:
+        lines.append(f"| {r['model'].upper()} | {r['solver']} | {r['rtol']:g} | {r['first_call_s']:.1f} | {r['median_s']:.3f} "
+                     f"| {r['steps']} ({r['rejected']}) | {r['real_time_factor']:.3f} | {r['thesis_real_time_factor']} |")  # fmt: skip
     write("solve", payload, "\n".join(lines) + "\n")
 
 

@@ -4,6 +4,9 @@ Importing epcjax enables float64 in JAX (``jax_enable_x64``) once, for the whole
 plant's states span 1e-7 m valve strokes to 1e6 Pa pressures, and the implicit solvers fail in
 float32 at the working tolerances. Set it before creating any JAX array you pass to epcjax.
 
+Importing epcjax also registers the Gymnasium ids ``epcjax/ClutchM{0,1,2}-v0`` (string entry
+points into `envs`; nothing heavy is imported).
+
 Physics from K. Szimandl (2015), PhD thesis, BME; equations restated in MODEL.md.
 """
 
@@ -19,6 +22,9 @@ from .params import Params, default_params  # noqa: E402
 from .scenarios import get_scenario  # noqa: E402
 from .smoothing import DEFAULT, HARD, Smoothing  # noqa: E402
 from .solve import SolveError, SolverConfig, Trajectory, simulate, solve  # noqa: E402
+from . import gym_registration as _gym_registration  # noqa: E402
+
+_gym_registration.register()  # gymnasium.make("epcjax/ClutchM2-v0") works after `import epcjax`
 
 __version__ = "0.1.0"
 

@@ -108,6 +108,11 @@ def solve_hybrid(model, inputs, y0, t0, t1, ts, config: SolverConfig, *, progres
     else:
         friction, direction = _friction_at_rest(model, inputs, t_start, y)
     code = diffrax.RESULTS.max_steps_reached._value
+    bar = None
+    if progress:  # one bar over simulated time (not one per phase)
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=t1 - t0, unit="s sim", desc="M0 hard (phases)", bar_format="{l_bar}{bar}| {n:.3f}/{total:.3f} s")
     for _ in range(max_phases):
         later = jumps[(jumps > t_start) & (jumps < t1)]
         t_end_phase = float(later.min()) if later.size else t1
@@ -116,7 +121,7 @@ def solve_hybrid(model, inputs, y0, t0, t1, ts, config: SolverConfig, *, progres
         mode = _modes_at(model, inputs, t_start, y, friction, direction)
         phase_model = eqx.tree_at(lambda m: m.mode, model, mode)
         seg = _solve_jit(phase_model, inputs, jnp.asarray(y), jnp.asarray(t_start), jnp.asarray(t_end_phase),
-                         jnp.asarray(np.clip(ts_np, t_start, t_end_phase)), config, progress, PHASE_EVENT)  # fmt: skip
+                         jnp.asarray(np.clip(ts_np, t_start, t_end_phase)), config, False, PHASE_EVENT)  # fmt: skip
         seg_code, t_end = int(seg.result_code), float(seg.t_reached)
         steps += int(seg.num_steps)
         accepted += int(seg.num_accepted)
@@ -125,6 +130,8 @@ def solve_hybrid(model, inputs, y0, t0, t1, ts, config: SolverConfig, *, progres
         out[take] = np.asarray(seg.y)[take]
         filled |= take
         y = np.array(seg.y_final, dtype=float)
+        if bar is not None:
+            bar.update(t_end - t_start)
         t_start = t_end
         if seg_code not in (0, EVENT_CODE):
             code = seg_code
@@ -140,6 +147,8 @@ def solve_hybrid(model, inputs, y0, t0, t1, ts, config: SolverConfig, *, progres
                 y[V_PST] = 0.0  # the piston stopped
                 friction, direction = _friction_at_rest(model, inputs, t_end, y)
             # a stick phase that ended (breakaway) is re-decided at the next phase start
+    if bar is not None:
+        bar.close()
     if code != 0:
         out[~filled] = np.inf
     return Trajectory(

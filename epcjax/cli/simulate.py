@@ -33,7 +33,9 @@ def register(sub) -> None:
     p.add_argument("--rtol", type=float, default=1e-6, help="relative tolerance (default 1e-6)")
     p.add_argument("--atol", type=float, default=1e-6,
                    help="absolute tolerance in units of each state's scale (default 1e-6)")  # fmt: skip
-    p.add_argument("--solver", default="kvaerno5", help="diffrax solver: kvaerno3/4/5, tsit5, ... (default kvaerno5)")
+    p.add_argument("--solver", default="rodas5p",
+                   help="rodas5p/rodas4 (Rosenbrock, epcjax._rosenbrock), kvaerno3/4/5 (diffrax implicit), "
+                        "tsit5/dopri5/dopri8 (explicit, non-stiff M2 only) (default rodas5p)")  # fmt: skip
     p.add_argument("--t1", type=float, default=None, help="end time [s] (default: the scenario's horizon)")
     p.add_argument("--dt-save", type=float, default=1e-4, help="output spacing [s] (default 1e-4)")
     p.add_argument("--out", default="epcjax-out", help="output directory (default ./epcjax-out)")
@@ -51,8 +53,15 @@ def _run_one(model_name, scenario, args):
     t1 = setup.t1 if args.t1 is None else args.t1
     n_save = int(round((t1 - setup.t0) / args.dt_save)) + 1
     config = SolverConfig(solver=args.solver, rtol=args.rtol, atol=args.atol)
+    from ..solve import ROSENBROCK
+
+    # a tqdm bar over simulated time where the run takes long (the diffrax solvers and the hybrid
+    # hard mode); the Rosenbrock path runs M0 clutching in well under a second after compiling
+    bar = not args.no_progress and (args.solver not in ROSENBROCK or args.smoothing == "hard")
+    if not args.no_progress:
+        print(f"{model_name.upper()} {scenario}: compiling and solving ({args.solver}) ...", flush=True)
     t_start = time.perf_counter()
-    traj = simulate(model, scenario, t1=t1, n_save=n_save, config=config, progress=not args.no_progress)
+    traj = simulate(model, scenario, t1=t1, n_save=n_save, config=config, progress=bar)
     wall = time.perf_counter() - t_start
     out = evaluate_outputs(model, setup.inputs, traj)
     extra = {}
