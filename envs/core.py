@@ -173,20 +173,34 @@ class EnvParams(eqx.Module):
         """Raise ValueError on out-of-range concrete fields (traced ones are skipped); returns self."""
         from epcjax._validate import is_concrete
 
-        if not is_concrete((self.w_track, self.w_pos, self.w_act, self.w_air, self.w_ic1, self.noise,
-                            self.randomize, self.max_steps, self.ref_mode)):  # fmt: skip
-            return
-        for name in ("w_track", "w_pos", "w_act", "w_air", "w_ic1", "noise"):
+        def concrete(name):
+            return is_concrete(getattr(self, name))
+
+        for name in ("w_track", "w_pos", "w_act", "w_air", "w_ic1", "noise", "x0_jitter"):
+            if not concrete(name):
+                continue
             v = np.asarray(getattr(self, name))
             if not np.all(np.isfinite(v) & (v >= 0)):
-                raise ValueError(f"EnvParams.{name} must be finite and >= 0, got {v}")
-        r = np.asarray(self.randomize)
-        if not np.all((r >= 0) & (r <= 1)):
-            raise ValueError(f"EnvParams.randomize must lie in [0, 1], got {r}")
-        if not np.all(np.asarray(self.max_steps) >= 1):
+                unit = " m" if name == "x0_jitter" else ""
+                raise ValueError(f"EnvParams.{name} must be finite and >= 0{unit}, got {v}")
+        if concrete("randomize"):
+            r = np.asarray(self.randomize)
+            if not np.all((r >= 0) & (r <= 1)):
+                raise ValueError(f"EnvParams.randomize must lie in [0, 1], got {r}")
+        if concrete("max_steps") and not np.all(np.asarray(self.max_steps) >= 1):
             raise ValueError(f"EnvParams.max_steps must be >= 1, got {np.asarray(self.max_steps)}")
-        if not np.all(np.isin(np.asarray(self.ref_mode), list(REF_MODES.values()))):
+        if concrete("ref_mode") and not np.all(np.isin(np.asarray(self.ref_mode), list(REF_MODES.values()))):
             raise ValueError(f"EnvParams.ref_mode must be one of {REF_MODES}, got {np.asarray(self.ref_mode)}")
+        if concrete("length_jitter") and not np.all(np.asarray(self.length_jitter) >= 0):
+            raise ValueError(f"EnvParams.length_jitter must be an integer >= 0, got {np.asarray(self.length_jitter)}")
+        if concrete("rel_box"):
+            b = np.asarray(self.rel_box, dtype=float)
+            if b.ndim < 2 or b.shape[-2:] != (3, 2):
+                raise ValueError(f"EnvParams.rel_box must have shape (3, 2) ([V_d, Fl_scale, mu_pst] x [lo, hi]), "
+                                 f"got shape {b.shape}")  # fmt: skip
+            lo, hi = b[..., 0], b[..., 1]
+            if not (np.all(np.isfinite(b)) and np.all((lo > 0) & (lo <= hi))):
+                raise ValueError(f"EnvParams.rel_box rows [lo, hi] must be finite with 0 < lo <= hi, got {b.tolist()}")
         if self.smoothing.hard:
             raise ValueError("EnvParams.smoothing must be smooth (the hard M0 solver is host-side, not jittable)")
         return self
@@ -381,7 +395,7 @@ class ClutchCore(eqx.Module):
         y = jnp.concatenate([rest_state(plant, x0), jnp.zeros(4)])
         meas = self._measure(plant, y, k_noise, params)
         z4 = jnp.zeros(4)
-        jl = jax.random.randint(k_len, (), 0, jnp.maximum(params.length_jitter, 0) + 1)
+        jl = jax.random.randint(k_len, (), 0, jnp.maximum(params.length_jitter, 0) + 1)  # validate: >= 0
         horizon = jnp.where(params.ref_mode == 0, jnp.maximum(params.max_steps - jl, 1), params.max_steps)
         state = EnvState(
             k=jnp.asarray(0, jnp.int32), y=y, plant=plant_p, ref=ref, x_prev=meas["x"],

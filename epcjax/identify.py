@@ -38,7 +38,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import equinox as eqx
 import jax
@@ -259,6 +259,27 @@ class FitResult:
                 **self.extra}  # fmt: skip
 
 
+def _check_fit_options(*, max_iter, gtol, ftol, patience, damping) -> None:
+    """ValueErrors naming the option, its value and the allowed range (concrete Python values)."""
+
+    def is_int(v):
+        return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
+
+    def is_real(v):
+        return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_)) \
+            and np.isfinite(v)  # fmt: skip
+
+    if not is_int(max_iter) or max_iter < 0:
+        raise ValueError(f"max_iter must be an integer >= 0, got {max_iter!r}")
+    if not is_int(patience) or patience < 1:
+        raise ValueError(f"patience must be an integer >= 1, got {patience!r}")
+    for name, v in (("gtol", gtol), ("ftol", ftol)):
+        if not is_real(v) or v < 0:
+            raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+    if not is_real(damping) or damping <= 0:
+        raise ValueError(f"damping must be a finite number > 0, got {damping!r}")
+
+
 def fit(
     problem: Problem,
     residual,
@@ -288,19 +309,49 @@ def fit(
             ``patience`` iterations in a row (the loss then moves at the solver's noise level).
         precondition: optimise in Gauss-Newton-whitened coordinates (module docstring).
         damping: mu of the preconditioner, relative to the largest diagonal entry of J^T J.
+
+    Raises ``ValueError`` before any solve for ``init`` symbols outside ``problem.names``, a
+    non-finite start value, a free parameter whose start value is <= 0 (the log coordinates
+    cannot move it), an empty, repeated or unknown ``free``, max_iter < 0, patience < 1,
+    gtol or ftol < 0 or damping <= 0.
     """
     names = problem.names
     p = len(names)
-    lam0 = np.asarray(problem.nominal, dtype=float)
-    if init:
-        for k, n in enumerate(names):
-            if n in init:
-                lam0[k] = float(init[n])
+    _check_fit_options(max_iter=max_iter, gtol=gtol, ftol=ftol, patience=patience, damping=damping)
+    lam0 = np.array(problem.nominal, dtype=float)  # a writable copy (np.asarray of a jax array is read-only)
+    from_init = set()
+    if init is not None:
+        if not isinstance(init, Mapping):
+            raise ValueError(f"init must be a dict symbol -> start value, got {type(init).__name__} {init!r}")
+        unknown = [n for n in init if n not in names]
+        if unknown:
+            raise ValueError(f"init sets {unknown}, which are not among the problem's parameters {names}")
+        for n, v in init.items():
+            k = names.index(n)
+            try:
+                lam0[k] = float(v)
+            except (TypeError, ValueError):
+                raise ValueError(f"init[{n!r}] must be a finite number, got {v!r}") from None
+            if not np.isfinite(lam0[k]):
+                raise ValueError(f"init[{n!r}] must be a finite number, got {v!r}")
+            from_init.add(n)
+    if isinstance(free, str):
+        raise ValueError(f"free must be a sequence of symbols, e.g. ({free!r},), got the string {free!r}")
     free = tuple(names) if free is None else tuple(free)
+    if not free:
+        raise ValueError(f"free must name at least one of the problem's parameters {names}, got ()")
     for n in free:
         if n not in names:
             raise ValueError(f"free parameter {n!r} is not among the problem's {names}")
-    fidx = np.asarray([names.index(n) for n in free])
+    if len(set(free)) != len(free):
+        raise ValueError(f"free parameters must be distinct, got {free}")
+    for n in free:
+        v = lam0[names.index(n)]
+        if not (np.isfinite(v) and v > 0):
+            where = f"init[{n!r}]" if n in from_init else f"the nominal value of free parameter {n!r}"
+            raise ValueError(f"{where} must be finite and > 0 (fit works in log coordinates "
+                             f"lambda = lambda_0 exp(theta)), got {float(v)!r}")  # fmt: skip
+    fidx = np.asarray([names.index(n) for n in free], dtype=int)
     config = _with_adjoint(config, "forward")
     start = time.perf_counter()
     n_eval = [0]

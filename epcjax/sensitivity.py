@@ -38,6 +38,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from . import params as P
+from ._validate import is_concrete
 from .inputs import Input, adapt_to_model
 from .models.base import PlantModel
 from .solve import SolverConfig, Trajectory, solve
@@ -401,6 +402,8 @@ def gradient(problem: Problem, objective: Callable[[Trajectory], Array], config:
     """(J, dJ/dlambda) of a scalar ``objective(trajectory)`` by reverse mode (``jax.value_and_grad``
     with the default checkpointed adjoint)."""
     lam = problem.nominal if lam is None else jnp.asarray(lam, dtype=float)
+    if lam.shape != (len(problem.names),):
+        raise ValueError(f"lam needs shape ({len(problem.names)},) for {problem.names}, got {lam.shape}")
     return _value_and_grad(problem, objective, lam, _with_adjoint(config, "recursive"))
 
 
@@ -409,15 +412,36 @@ def _value_and_grad(problem, objective, lam, config):
     return jax.value_and_grad(lambda l: objective(trajectory(problem, l, config)))(lam)
 
 
-@jax.jit
 def normed_index(t, y, S, lam):
     """Normed sensitivity (4.40), shape (p, n):
 
     s_ij = sqrt(1/T int_t0^t1 S_ji(t)^2 dt) * lambda_i / (x_j,max - x_j,min),
 
     T = t1 - t0, trapezoidal rule on the output grid. A state that does not move
-    (x_max = x_min) gets 0.
+    (x_max = x_min) gets 0. Shapes: t (n_t,), y (n_t, n), S (n_t, n, p), lam (p,); raises
+    ``ValueError`` for other shapes, fewer than 2 time points or (concrete ``t``) t[-1] <= t[0].
     """
+    shapes = tuple(np.shape(a) for a in (t, y, S, lam))
+    st, sy, sS, sl = shapes
+    if len(st) != 1 or st[0] < 2:
+        raise ValueError(f"t must be a 1-d time grid with at least 2 points, got shape {st}")
+    n_t = st[0]
+    if len(sS) != 3 or sS[0] != n_t:
+        raise ValueError(f"S must have shape (n_t, n, p) = ({n_t}, n, p) to match t, got {sS}")
+    if sy != sS[:2]:
+        raise ValueError(f"y must have shape (n_t, n) = {sS[:2]} to match S {sS}, got {sy}")
+    if sl != sS[2:]:
+        raise ValueError(f"lam must have shape (p,) = {sS[2:]} to match S {sS}, got {sl}")
+    if is_concrete(t):
+        tt = np.asarray(t, dtype=float)
+        if not (np.isfinite(tt[0]) and np.isfinite(tt[-1]) and tt[-1] > tt[0]):
+            raise ValueError(f"t must span a positive finite interval (t[-1] > t[0]), got t[0] = {float(tt[0])!r}, "
+                             f"t[-1] = {float(tt[-1])!r}")  # fmt: skip
+    return _normed_index(t, y, S, lam)
+
+
+@jax.jit
+def _normed_index(t, y, S, lam):
     t, y, S, lam = (jnp.asarray(a, dtype=float) for a in (t, y, S, lam))
     T = t[-1] - t[0]
     rms = jnp.sqrt(jnp.trapezoid(S**2, t, axis=0) / T)  # (n, p)
@@ -433,7 +457,20 @@ def ranking(scores: dict[str, float]) -> list[str]:
 
 
 def kendall_tau(order_a: Sequence[str], order_b: Sequence[str]) -> float:
-    """Kendall rank correlation of two orderings of the same names (1 = identical, -1 = reversed)."""
+    """Kendall rank correlation of two orderings of the same names (1 = identical, -1 = reversed).
+
+    Raises ``ValueError`` if an ordering repeats a name or the two hold different names.
+    """
+    order_a, order_b = list(order_a), list(order_b)
+    for label, order in (("order_a", order_a), ("order_b", order_b)):
+        dup = sorted({n for n in order if order.count(n) > 1})
+        if dup:
+            raise ValueError(f"{label} repeats {dup}: an ordering names each item once, got {order}")
+    only_a = [n for n in order_a if n not in order_b]
+    only_b = [n for n in order_b if n not in order_a]
+    if only_a or only_b:
+        raise ValueError(f"kendall_tau needs two orderings of the same names: only in order_a {only_a}, "
+                         f"only in order_b {only_b}")  # fmt: skip
     a = {n: i for i, n in enumerate(order_a)}
     b = {n: i for i, n in enumerate(order_b)}
     names = list(a)

@@ -240,6 +240,11 @@ def sweep(
     """
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+    if not isinstance(chunk_size, (int, np.integer)) or isinstance(chunk_size, (bool, np.bool_)) or chunk_size < 1:
+        raise ValueError(f"chunk_size must be an integer >= 1, got {chunk_size!r}")
+    devices = list(jax.devices() if devices is None else devices)
+    if not devices:
+        raise ValueError("devices must list at least one device (or be None for jax.devices()), got []")
     names, axes, coords, shape, lam = _members_matrix(grid, members)
     _validate_members(model, names, lam)
     config = SolverConfig() if config is None else config
@@ -247,10 +252,7 @@ def sweep(
         config = dataclasses.replace(config, adjoint="recursive")
     problem = make_problem(model, scenario, names, t0=t0, t1=t1, n_save=n_save)
     n_members = lam.shape[0]
-    devices = list(jax.devices() if devices is None else devices)
     n_dev = len(devices)
-    if chunk_size < 1:
-        raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
     chunk = -(-min(chunk_size, n_members) // n_dev) * n_dev
     if sort_by is not None:
         if sort_by not in names:
@@ -364,7 +366,22 @@ def load(out: str | Path) -> SweepResult:
 
 
 def grid_from_spec(specs: Sequence[str]) -> dict[str, np.ndarray]:
-    """Parse ``NAME=lo:hi:n`` (linear), ``NAME=lo:hi:n:log`` or ``NAME=v1,v2,...`` into a grid."""
+    """Parse ``NAME=lo:hi:n`` (linear), ``NAME=lo:hi:n:log`` or ``NAME=v1,v2,...`` into a grid.
+
+    Raises ``ValueError`` naming the spec for a missing ``=``, a malformed number, n < 1, a
+    non-finite value, a suffix other than ``log``, a log range with lo <= 0 or hi <= 0, or an axis
+    given twice (``KeyError`` for an unknown symbol, as `check_names`).
+    """
+
+    def number(spec, what, text):
+        try:
+            v = float(text)
+        except ValueError:
+            raise ValueError(f"{spec!r}: {what} must be a number, got {text.strip()!r}") from None
+        if not np.isfinite(v):
+            raise ValueError(f"{spec!r}: {what} must be finite, got {text.strip()!r}")
+        return v
+
     grid: dict[str, np.ndarray] = {}
     for spec in specs:
         if "=" not in spec:
@@ -372,20 +389,27 @@ def grid_from_spec(specs: Sequence[str]) -> dict[str, np.ndarray]:
         name, rhs = spec.split("=", 1)
         name = name.strip()
         check_names([name])
+        if name in grid:
+            raise ValueError(f"{spec!r}: axis {name!r} is given twice")
         if ":" in rhs:
             parts = rhs.split(":")
             if len(parts) not in (3, 4):
                 raise ValueError(f"{spec!r}: range needs lo:hi:n[:log]")
-            lo, hi, n = float(parts[0]), float(parts[1]), int(parts[2])
+            lo, hi = number(spec, "lo", parts[0]), number(spec, "hi", parts[1])
+            try:
+                n = int(parts[2])
+            except ValueError:
+                raise ValueError(f"{spec!r}: n must be an integer >= 1, got {parts[2].strip()!r}") from None
             if n < 1:
-                raise ValueError(f"{spec!r}: n must be >= 1, got {n}")
+                raise ValueError(f"{spec!r}: n must be an integer >= 1, got {n}")
             if len(parts) == 4:
-                if parts[3] != "log" or lo <= 0 or hi <= 0:
-                    raise ValueError(f"{spec!r}: a log range needs lo, hi > 0 and the suffix ':log'")
+                if parts[3].strip() != "log":
+                    raise ValueError(f"{spec!r}: the only range suffix is ':log', got {parts[3]!r}")
+                if lo <= 0 or hi <= 0:
+                    raise ValueError(f"{spec!r}: a log range needs lo > 0 and hi > 0, got lo = {lo!r}, hi = {hi!r}")
                 grid[name] = np.geomspace(lo, hi, n)
             else:
                 grid[name] = np.linspace(lo, hi, n)
         else:
-            grid[name] = np.asarray([float(v) for v in rhs.split(",")])
+            grid[name] = np.asarray([number(spec, "each value", v) for v in rhs.split(",")])
     return grid
-

@@ -51,13 +51,21 @@ def test_solve_traces_once():
         assert int(tr.result_code) == 0
 
 
+def _compilations() -> int:
+    """Compilations over every jit `_solve_jit` holds (with and without compiler options)."""
+    return sum(fn._cache_size() for fn in solve_mod._solve_jit._jitted.values())
+
+
 def test_public_solve_does_not_recompile():
     """epcjax.solve outside jit: one compilation of `_solve_jit` for all the value changes."""
-    cache = solve_mod._solve_jit._cached
     variants = _variants("m2")
     model, inputs, y0, t1, cfg = variants[0]
     epcjax.solve(model, inputs, y0, t1, n_save=9, config=cfg)
-    before = cache._cache_size()
+    before = _compilations()
+    assert before >= 1  # the first solve compiled through the cache we watch
     for model, inputs, y0, t1, cfg in variants[1:]:
         epcjax.solve(model, inputs, y0, t1, n_save=9, config=cfg)
-    assert cache._cache_size() == before
+    assert _compilations() == before
+    # and the cache does register a real change of structure (a longer output grid)
+    epcjax.solve(model, inputs, y0, t1, n_save=10, config=cfg)
+    assert _compilations() == before + 1

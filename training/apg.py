@@ -67,6 +67,15 @@ def train_apg(model: str = "m2", out_dir=None, iterations: int = 200, batch: int
 
     from .evaluate import ObsPolicy, eval_return
 
+    _check_int("iterations", iterations, 0)
+    _check_int("batch", batch, 1)
+    _check_int("horizon", horizon, 1)
+    _check_int("episode_steps", episode_steps, 1)
+    _check_int("eval_every", eval_every, 1)
+    _check_int("eval_episodes", eval_episodes, 1)
+    _check_real("lr", lr, positive=True)
+    _check_real("clip", clip, positive=True)
+    _check_real("w_du", w_du, positive=False)
     if episode_steps % horizon:
         raise ValueError(f"episode_steps ({episode_steps}) must be a multiple of horizon ({horizon})")
     kw = env_config(model) if env_kwargs is None else dict(env_kwargs)
@@ -178,6 +187,20 @@ def train_apg(model: str = "m2", out_dir=None, iterations: int = 200, batch: int
         (out / "train.json").write_text(json.dumps({k: v for k, v in result.items() if "policy" not in k}, indent=2,
                                                    default=str))  # fmt: skip
     return result
+
+
+def _check_int(name: str, value, lo: int) -> None:
+    """Raise ValueError unless ``value`` is an integer (not a bool) >= ``lo``."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or value < lo:
+        raise ValueError(f"{name} must be an integer >= {lo}, got {value!r}")
+
+
+def _check_real(name: str, value, positive: bool) -> None:
+    """Raise ValueError unless ``value`` is a finite real number > 0 (``positive``) or >= 0."""
+    ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
+    ok = ok and bool(np.isfinite(value)) and (value > 0 if positive else value >= 0)
+    if not ok:
+        raise ValueError(f"{name} must be a finite number {'> 0' if positive else '>= 0'}, got {value!r}")
 
 
 def _write_csv(path: Path, rows: list[dict]) -> None:

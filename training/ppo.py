@@ -73,7 +73,23 @@ def train_ppo(env_id: str = "epcjax/ClutchM1-v0", out_dir=None, total_timesteps:
               **ppo_kw) -> dict:  # fmt: skip
     """Train PPO; returns ``{"policy", "log", "wall_s", "compile_s", ...}`` and, with
     ``out_dir``, writes ``log.csv``, ``checkpoint/`` (last), ``best/`` (best evaluation) and
-    ``train.json``."""
+    ``train.json``.
+
+    ``total_timesteps``, ``num_envs``, ``num_steps`` and ``chunk_steps`` (default 8 PPO
+    iterations) must be integers >= 1 (ValueError otherwise); ``chunk_steps`` is rounded down to
+    a whole number (at least one) of iterations of ``num_envs * num_steps`` steps, and the run
+    to a whole number of chunks (``meta["total_timesteps"]``)."""
+    from .apg import _check_int
+
+    cfg = dict(PPO_DEFAULTS)
+    cfg.update(ppo_kw)
+    _check_int("total_timesteps", total_timesteps, 1)
+    _check_int("num_envs", cfg["num_envs"], 1)
+    _check_int("num_steps", cfg["num_steps"], 1)
+    if chunk_steps is not None:
+        _check_int("chunk_steps", chunk_steps, 1)
+    _check_int("eval_episodes", eval_episodes, 0)
+
     from rejax import PPO
     from rejax.evaluate import evaluate
     from tqdm.auto import tqdm
@@ -84,11 +100,10 @@ def train_ppo(env_id: str = "epcjax/ClutchM1-v0", out_dir=None, total_timesteps:
 
     model = env_id.lower().split("clutch")[-1][:2] if "clutch" in env_id.lower() else env_id.lower()
     env_kwargs = train_config(model) if env_kwargs is None else dict(env_kwargs)
-    cfg = dict(PPO_DEFAULTS)
-    cfg.update(ppo_kw)
     it_steps = cfg["num_envs"] * cfg["num_steps"]
-    chunk_steps = max(it_steps, (chunk_steps or 8 * it_steps) // it_steps * it_steps)
-    n_chunks = max(1, int(np.ceil(total_timesteps / chunk_steps)))
+    # a whole number of PPO iterations per chunk (rounded down, at least one iteration)
+    chunk_steps = max(it_steps, (8 * it_steps if chunk_steps is None else chunk_steps) // it_steps * it_steps)
+    n_chunks = int(np.ceil(total_timesteps / chunk_steps))  # >= 1: total_timesteps >= 1
     env, params = make_gymnax(env_id, **env_kwargs)
     max_steps = int(np.asarray(params.max_steps))
     eval_params = params.replace(length_jitter=0)

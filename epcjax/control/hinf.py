@@ -97,6 +97,8 @@ def d2c_bilinear(sys_d, Ts: float):
     transfer function, so the same H-inf norm; `control.c2d(., Ts, "tustin")` maps back exactly."""
     import control as ct
 
+    if not (np.isfinite(float(Ts)) and float(Ts) > 0):
+        raise ValueError(f"d2c_bilinear sample time Ts must be finite and > 0 s, got {Ts!r}")
     A, B, C, D = (np.asarray(m, dtype=float) for m in (sys_d.A, sys_d.B, sys_d.C, sys_d.D))
     n = A.shape[0]
     alpha = 2.0 / Ts
@@ -115,6 +117,20 @@ def _hinfsyn_bisection(P, nmeas: int, ncon: int, gamma0: float = 1e4):
     return ct.ss(out[1], out[2], out[3], out[4]), float(out[0])
 
 
+def _check_order_ts(order, Ts, allow_none: bool = False) -> None:
+    """ValueError unless ``order`` is an integer >= 1 and ``Ts`` > 0 s (or None where allowed)."""
+    if isinstance(order, bool) or not isinstance(order, (int, np.integer)) or order < 1:
+        raise ValueError(f"H-inf controller order must be an integer >= 1, got {order!r}")
+    if Ts is None and allow_none:
+        return
+    try:
+        ts = float(Ts)
+    except (TypeError, ValueError):
+        raise ValueError(f"H-inf sample time Ts must be a number > 0 s, got {Ts!r}") from None
+    if not (np.isfinite(ts) and ts > 0):
+        raise ValueError(f"H-inf sample time Ts must be finite and > 0 s, got {Ts!r}")
+
+
 def synthesize(order: int = 5, weights: dict | None = None, gain: float | None = None, Ts: float | None = None):
     """hinfsyn on (5.7), then balanced truncation to ``order`` states.
 
@@ -131,6 +147,7 @@ def synthesize(order: int = 5, weights: dict | None = None, gain: float | None =
     """
     import control as ct
 
+    _check_order_ts(order, Ts, allow_none=True)
     P = generalized_plant(weights, gain)
     if Ts is None:
         K_full, _, gamma, _ = ct.hinfsyn(P, 2, 1)
@@ -216,6 +233,7 @@ class HInfController(eqx.Module):
         the sampled-data (w-plane) design at ``Ts`` (`synthesize`), else the continuous one."""
         import control as ct
 
+        _check_order_ts(order, Ts)
         model = make_model("m2") if model is None else model
         gain = plant_gain(model)
         syn = synthesize(order, weights, gain, Ts if sampled else None)

@@ -144,8 +144,14 @@ def engagement_indices(t, x_pst, x_ref, x100: float = X100) -> dict[str, float]:
 def eps2(t, x_ref, x_pst) -> float:
     """|eps|_2 (5.30) [%]: 100 sqrt(1/T int ((x_ref - x_pst)/mean(x_ref))^2 dt), trapezoidal."""
     t, xr, x = _np(t), _np(x_ref), _np(x_pst)
+    if t.ndim != 1 or t.size < 2:
+        raise ValueError(f"eps2 needs a 1-D time grid t with at least 2 samples, got shape {t.shape}")
     T = t[-1] - t[0]
+    if not T > 0:
+        raise ValueError(f"eps2 needs an increasing time grid: duration T = t[-1] - t[0] must be > 0 s, got {T!r}")
     mean_ref = np.trapezoid(xr, t) / T
+    if not (np.isfinite(mean_ref) and mean_ref != 0):
+        raise ValueError(f"eps2 normalises by mean(x_ref), which must be finite and nonzero, got {mean_ref!r}")
     return float(100.0 * np.sqrt(np.trapezoid(((xr - x) / mean_ref) ** 2, t) / T))
 
 

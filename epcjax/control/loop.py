@@ -281,6 +281,14 @@ class ClosedLoop(eqx.Module):
             raise ValueError(f"ClosedLoop.noise must lie in [0, 0.5] (fraction of X100), got {np.asarray(self.noise)}")
         if self.n_sub < 1:
             raise ValueError(f"ClosedLoop.n_sub must be >= 1, got {self.n_sub}")
+        est_ts = getattr(self.estimator, "Ts", None)
+        if est_ts is not None and is_concrete(est_ts) and is_concrete(self.Ts):
+            # the observer's Phi/Gam/Lam are discretised at its design Ts: another loop Ts is wrong
+            e, ts = np.asarray(est_ts, dtype=float), np.asarray(self.Ts, dtype=float)
+            if not np.all(np.isclose(e, ts, rtol=1e-9, atol=0.0)):
+                raise ValueError(f"the estimator {type(self.estimator).__name__} was designed for Ts = {e} s, "
+                                 f"but ClosedLoop.Ts = {ts} s; design it at the loop's Ts "
+                                 f"(e.g. HighGainObserver.design(Ts={ts}))")  # fmt: skip
         if isinstance(self.allocator, DirectMassFlow) and self.plant.input_kind != "mass_flow":
             raise ValueError(f"DirectMassFlow drives M2 only; {self.plant.name.upper()} needs a valve "
                              "decomposition (StaticDecomposition or DynamicDecomposition)")  # fmt: skip
@@ -389,6 +397,23 @@ def run_batch(make_loop, thetas, states: LoopState, reference: Reference, n_step
     return jax.vmap(lambda th, st: _run(make_loop(th), st, reference, n_steps))(thetas, states)
 
 
+def _n_intervals(t1, Ts) -> int:
+    """The number of sample intervals in ``[0, t1]``: ``t1`` must be > 0 and a multiple of ``Ts``."""
+    t1, Ts = float(t1), float(Ts)
+    if not (math.isfinite(t1) and t1 > 0):
+        raise ValueError(f"t1 must be a finite horizon > 0 s, got t1 = {t1!r} (Ts = {Ts} s)")
+    n = int(round(t1 / Ts))
+    if n < 1 or not math.isclose(n * Ts, t1, rel_tol=0, abs_tol=1e-9):
+        raise ValueError(f"the horizon t1 = {t1} s must be a positive multiple of Ts = {Ts} s")
+    return n
+
+
+def _check_max_chunk(max_chunk) -> int:
+    if isinstance(max_chunk, bool) or not isinstance(max_chunk, (int, np.integer)) or max_chunk < 1:
+        raise ValueError(f"max_chunk must be an integer >= 1, got {max_chunk!r}")
+    return int(max_chunk)
+
+
 def _chunk_size(n: int, max_chunk: int) -> int:
     for c in range(min(n, max_chunk), 0, -1):
         if n % c == 0:
@@ -445,10 +470,9 @@ def simulate(loop: ClosedLoop, reference: Reference, y0=None, *, t1: float | Non
 
     from tqdm.auto import tqdm
 
+    max_chunk = _check_max_chunk(max_chunk)
     t1 = float(reference.horizon) if t1 is None else t1
-    n_total = int(round(t1 / float(loop.Ts)))
-    if not math.isclose(n_total * float(loop.Ts), t1, rel_tol=0, abs_tol=1e-9):
-        raise ValueError(f"the horizon {t1} s must be a multiple of Ts = {float(loop.Ts)} s")
+    n_total = _n_intervals(t1, loop.Ts)
     y0 = rest_state(loop.plant, reference.initial_stroke()) if y0 is None else jnp.asarray(y0, float)
     state = init_state(loop, y0, reference, key)
     chunk = _chunk_size(n_total, max_chunk)
@@ -483,10 +507,11 @@ def batch_simulate(make_loop, thetas, reference: Reference, *, t1: float | None 
 
     from tqdm.auto import tqdm
 
+    max_chunk = _check_max_chunk(max_chunk)
     n_batch = jax.tree_util.tree_leaves(thetas)[0].shape[0]
     loop0 = make_loop(jax.tree_util.tree_map(lambda a: a[0], thetas))
     t1 = float(reference.horizon) if t1 is None else t1
-    n_total = int(round(t1 / float(loop0.Ts)))
+    n_total = _n_intervals(t1, loop0.Ts)
     key = jax.random.PRNGKey(0) if key is None else key
     keys = jax.random.split(key, n_batch)
 

@@ -151,3 +151,9 @@ def test_normed_index_closed_form():
 def test_kendall_tau():
     assert sens.kendall_tau(sens.THESIS_ORDER, sens.THESIS_ORDER) == 1.0
     assert sens.kendall_tau(sens.THESIS_ORDER, sens.THESIS_ORDER[::-1]) == -1.0
+    # One adjacent swap among 6 names: 1 of the 15 pairs discordant, tau = (14 - 1) / 15.
+    swapped = list(sens.THESIS_ORDER)
+    swapped[2], swapped[3] = swapped[3], swapped[2]
+    assert len(swapped) == 6
+    assert sens.kendall_tau(sens.THESIS_ORDER, swapped) == pytest.approx(13 / 15)
+    assert sens.kendall_tau(swapped, sens.THESIS_ORDER) == pytest.approx(13 / 15)

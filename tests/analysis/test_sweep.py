@@ -75,3 +75,33 @@ def test_grid_spec_parses_ranges(lo, factor, n, log):
     v = g["V_d"]
     assert v.size == n and v[0] == pytest.approx(lo) and v[-1] == pytest.approx(hi if n > 1 else lo)
     assert np.all(np.diff(v) >= -1e-12 * hi)
+    if n > 1 and log:  # equal ratios: constant steps of log(v)
+        np.testing.assert_allclose(np.diff(np.log(v)), np.log(hi / lo) / (n - 1), rtol=1e-9, atol=1e-12)
+    elif n > 1:  # equal steps
+        np.testing.assert_allclose(np.diff(v), (hi - lo) / (n - 1), rtol=1e-9, atol=1e-12 * hi)
+
+
+@pytest.mark.parametrize(
+    ("spec", "match"),
+    [
+        ("V_d=1e-4:1e-3:0", r"'V_d=1e-4:1e-3:0': n must be an integer >= 1, got 0"),
+        ("V_d=1e-4:1e-3:-3", r"n must be an integer >= 1, got -3"),
+        ("V_d=1e-4:1e-3:2.5", r"n must be an integer >= 1, got '2.5'"),
+        ("V_d=0:1e-3:5:log", r"a log range needs lo > 0 and hi > 0, got lo = 0\.0"),
+        ("V_d=-1e-4:1e-3:5:log", r"a log range needs lo > 0 and hi > 0, got lo = -0\.0001"),
+        ("V_d=1e-4:0:5:log", r"a log range needs lo > 0 and hi > 0.*hi = 0\.0"),
+        ("V_d=1e-4:1e-3:5:lin", r"the only range suffix is ':log', got 'lin'"),
+        ("V_d 1e-4:1e-3:5", r"must look like NAME=lo:hi:n or NAME=v1,v2,..., got 'V_d 1e-4:1e-3:5'"),
+        ("V_d1e-4,1e-3", r"must look like NAME=lo:hi:n"),
+        ("V_d=1e-4:1e-3", r"range needs lo:hi:n\[:log\]"),
+        ("V_d=a:1e-3:5", r"lo must be a number, got 'a'"),
+        ("V_d=1e-4:inf:5", r"hi must be finite, got 'inf'"),
+        ("V_d=1e-4,,1e-3", r"each value must be a number, got ''"),
+        ("V_d=1e-4,nan", r"each value must be finite, got 'nan'"),
+    ],
+)
+def test_grid_spec_rejects_malformed_axes(spec, match):
+    with pytest.raises(ValueError, match=match):
+        sw.grid_from_spec([spec])
+    with pytest.raises(ValueError, match=r"axis 'V_d' is given twice"):
+        sw.grid_from_spec(["V_d=1e-4,2e-4", "V_d=3e-4"])

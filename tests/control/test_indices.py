@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import itertools
 import math
 
 import numpy as np
@@ -138,9 +137,11 @@ def test_air_mass():
     assert I.air_mass(np.array([0.0, 1e-4, 3e-4])) == pytest.approx(3e-4)
 
 
-@pytest.mark.parametrize("name", list(itertools.islice(I.INDEX_NAMES, 0, 18, 5)))
-def test_spec_pass_boundaries(name):
-    ind = dict(I.SPEC)
-    assert I.spec_pass(ind)[name]
-    ind[name] = I.SPEC[name] * 1.01 + 1e-6
-    assert not I.spec_pass(ind)[name]
+def test_spec_pass_boundaries():
+    """Every one of the 18 spec entries passes at its limit and fails just above it."""
+    assert len(I.INDEX_NAMES) == 18
+    for name in I.INDEX_NAMES:
+        ind = dict(I.SPEC)
+        assert I.spec_pass(ind)[name], name
+        ind[name] = I.SPEC[name] * 1.01 + 1e-6
+        assert not I.spec_pass(ind)[name], name

@@ -40,8 +40,15 @@ def test_ppo_smoke_run_writes_csv_log_and_checkpoints(tmp_path):
     assert all(float(r["chunk_s"]) > 0 for r in rows)
     pol, meta = load(tmp_path / "checkpoint")
     assert meta["algo"] == "ppo" and meta["seed"] == 3 and meta["library"] == "rejax"
-    a = np.asarray(pol(np.zeros(pol.weights[0].shape[0])))
-    assert a.shape == (1,) and -1 <= a[0] <= 1
+    # the checkpoint has the requested architecture, the env's action box and rejax's running
+    # observation normalisation (not the identity)
+    from envs.gym_env import build
+
+    core, _ = build("m2", **M2_KW)
+    assert [w.shape for w in pol.weights] == [(core.obs_dim, 16), (16, 16), (16, 1)]
+    assert pol.activation == "tanh" and pol.squash == "clip" and pol.low == (-1.0,) and pol.high == (1.0,)
+    assert not np.allclose(np.asarray(pol.obs_std), 1.0) and np.all(np.isfinite(np.asarray(pol.obs_mean)))
+    assert np.all(np.isfinite(np.asarray(pol.raw(np.zeros(core.obs_dim)))))
     # the checkpoint is the trained actor: it equals the policy train_ppo returned
     obs = np.linspace(-1, 1, pol.weights[0].shape[0])
     np.testing.assert_allclose(np.asarray(pol(obs)), np.asarray(res["policy"](obs)), rtol=1e-12)
@@ -69,8 +76,10 @@ def test_the_gradient_through_one_env_step_matches_finite_differences():
 
 
 def test_a_short_bptt_run_beats_a_random_policy(tmp_path):
-    """Margin tested: the BPTT-trained policy's mean return over 8 held-out episodes is higher
-    than the random policy's by more than 20 % of |random| (and than the initial policy's)."""
+    """Margin tested: on 8 fresh episodes (keys split(PRNGKey(20_000)), which train_apg never
+    sees; its own evaluation keys split(PRNGKey(10_000 + seed)) select ``best``), the
+    BPTT-trained policy's mean return is higher than the random policy's by more than 20 % of
+    |random|, and its selection-key return is higher than the initial policy's."""
     from envs.gym_env import build
     from training.apg import train_apg
     from training.evaluate import ObsPolicy, eval_return
@@ -79,14 +88,19 @@ def test_a_short_bptt_run_beats_a_random_policy(tmp_path):
     res = train_apg("m2", out_dir=tmp_path, iterations=APG_IT, batch=8, horizon=50, episode_steps=100, lr=APG_LR,
                     hidden=(32, 32), eval_every=APG_IT, eval_episodes=8, progress=False)  # fmt: skip
     core, params = build("m2", episode_steps=100, action="sigma", integrator="rk4")
-    keys = jax.random.split(jax.random.PRNGKey(10_000), 8)
-    r_rand = float(np.mean(eval_return(core, params, RandomPolicy(), keys)))
     pol, _ = load(tmp_path / "best")
-    r_best = float(np.mean(eval_return(core, params, ObsPolicy(pol), keys)))  # the checkpoint, same keys
-    assert r_best == pytest.approx(res["best_return"], rel=1e-9)
-    print(f"BPTT {r_best:.2f} vs random {r_rand:.2f} (initial policy {res['initial_return']:.2f})")
-    assert r_best > r_rand + 0.2 * abs(r_rand), (r_best, r_rand)
+    # the checkpoint is the selected policy: it reproduces best_return on train_apg's own eval keys
+    sel_keys = jax.random.split(jax.random.PRNGKey(10_000), 8)
+    r_sel = float(np.mean(eval_return(core, params, ObsPolicy(pol), sel_keys)))
+    assert r_sel == pytest.approx(res["best_return"], rel=1e-9)
     assert res["best_return"] > res["initial_return"], res["log"]
+    # held out: fresh keys for the comparison with the random policy
+    keys = jax.random.split(jax.random.PRNGKey(20_000), 8)
+    r_rand = float(np.mean(eval_return(core, params, RandomPolicy(), keys)))
+    r_best = float(np.mean(eval_return(core, params, ObsPolicy(pol), keys)))
+    print(f"held out: BPTT {r_best:.2f} vs random {r_rand:.2f}; selection keys: BPTT {r_sel:.2f}, "
+          f"initial policy {res['initial_return']:.2f}")  # fmt: skip
+    assert r_best > r_rand + 0.2 * abs(r_rand), (r_best, r_rand)
 
 
 def test_policy_checkpoint_round_trip(tmp_path):
@@ -101,3 +115,51 @@ def test_policy_checkpoint_round_trip(tmp_path):
     assert meta["algo"] == "test" and back.squash == "sigmoid"
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
         load(tmp_path / "missing")
+
+
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        (dict(iterations=-1), r"iterations must be an integer >= 0, got -1"),
+        (dict(batch=0), r"batch must be an integer >= 1, got 0"),
+        (dict(batch=-4), r"batch must be an integer >= 1"),
+        (dict(horizon=0), r"horizon must be an integer >= 1, got 0"),
+        (dict(horizon=-50), r"horizon must be an integer >= 1"),
+        (dict(horizon=2.5), r"horizon must be an integer >= 1, got 2.5"),
+        (dict(episode_steps=0), r"episode_steps must be an integer >= 1"),
+        (dict(eval_every=0), r"eval_every must be an integer >= 1, got 0"),
+        (dict(eval_every=-1), r"eval_every must be an integer >= 1"),
+        (dict(eval_episodes=0), r"eval_episodes must be an integer >= 1, got 0"),
+        (dict(lr=0.0), r"lr must be a finite number > 0, got 0.0"),
+        (dict(lr=-1e-3), r"lr must be a finite number > 0"),
+        (dict(lr=float("nan")), r"lr must be a finite number > 0"),
+        (dict(clip=0.0), r"clip must be a finite number > 0"),
+        (dict(w_du=-0.1), r"w_du must be a finite number >= 0"),
+        (dict(episode_steps=100, horizon=30), r"episode_steps \(100\) must be a multiple of horizon \(30\)"),
+    ],
+)
+def test_train_apg_rejects_bad_arguments_before_compiling(kw, match):
+    from training.apg import train_apg
+
+    with pytest.raises(ValueError, match=match):
+        train_apg("m2", progress=False, **kw)
+
+
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        (dict(total_timesteps=0), r"total_timesteps must be an integer >= 1, got 0"),
+        (dict(total_timesteps=-256), r"total_timesteps must be an integer >= 1"),
+        (dict(num_envs=0), r"num_envs must be an integer >= 1, got 0"),
+        (dict(num_steps=0), r"num_steps must be an integer >= 1, got 0"),
+        (dict(num_steps=-8), r"num_steps must be an integer >= 1"),
+        (dict(chunk_steps=0), r"chunk_steps must be an integer >= 1, got 0"),
+        (dict(chunk_steps=-256), r"chunk_steps must be an integer >= 1"),
+        (dict(eval_episodes=-1), r"eval_episodes must be an integer >= 0, got -1"),
+    ],
+)
+def test_train_ppo_rejects_bad_arguments_before_compiling(kw, match):
+    from training.ppo import train_ppo
+
+    with pytest.raises(ValueError, match=match):
+        train_ppo("epcjax/ClutchM2-v0", progress=False, **kw)
