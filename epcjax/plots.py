@@ -17,6 +17,19 @@ def _plt():
     return plt
 
 
+def save(fig, path: str | Path, dpi: int = 120, suptitle: str = "") -> Path:
+    """Lay out, write (creating the folder) and close a figure; returns the path. Shared by every
+    figure of the package, so that all of them are written the same way."""
+    if suptitle:
+        fig.suptitle(suptitle)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=dpi)
+    _plt().close(fig)
+    return path
+
+
 MODEL_STYLE = {"m0": dict(color="k", lw=1.6), "m1": dict(color="tab:blue", lw=1.2, ls="--"),
                "m2": dict(color="tab:red", lw=1.2, ls="-.")}  # fmt: skip
 VALVE_COLOR = {"sl": "tab:red", "bl": "tab:green", "se": "tab:blue", "be": "tab:purple"}
@@ -38,10 +51,7 @@ def comparison_figure(cols_by_model: Mapping[str, Mapping[str, np.ndarray]], pat
         ax.grid(alpha=0.3)
     if title:
         ax_p.set_title(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return Path(path)
+    return save(fig, path)
 
 
 def valve_figure(cols: Mapping[str, np.ndarray], path: str | Path, title: str = "") -> Path:
@@ -60,10 +70,7 @@ def valve_figure(cols: Mapping[str, np.ndarray], path: str | Path, title: str = 
     axes[-1].set_xlabel("time [s]")
     if title:
         axes[0].set_title(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return Path(path)
+    return save(fig, path)
 
 
 def chamber_figure(cols: Mapping[str, np.ndarray], path: str | Path, title: str = "") -> Path:
@@ -80,7 +87,4 @@ def chamber_figure(cols: Mapping[str, np.ndarray], path: str | Path, title: str 
     np.atleast_1d(axes)[-1].set_xlabel("time [s]")
     if title:
         np.atleast_1d(axes)[0].set_title(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return Path(path)
+    return save(fig, path)

@@ -485,7 +485,7 @@ def kendall_tau(order_a: Sequence[str], order_b: Sequence[str]) -> float:
 
 def figure_4_2(results: dict[str, SensitivityResult], path: str | Path, title: str = "") -> Path:
     """Bar plot like Fig. 4.2: normed sensitivity [%] of each state per parameter, one panel per run."""
-    from .plots import _plt
+    from .plots import _plt, save
 
     plt = _plt()
     n = len(results)
@@ -503,9 +503,4 @@ def figure_4_2(results: dict[str, SensitivityResult], path: str | Path, title: s
         ax.set_title(label)
         ax.grid(alpha=0.3, axis="y")
         ax.legend()
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return Path(path)
+    return save(fig, path, suptitle=title)

@@ -405,7 +405,7 @@ _COLORS = {STABLE: "k", MARGINAL: "tab:orange", UNSTABLE: "tab:red"}
 def figure_4_1(emap: EquilibriumMap, path: str | Path, title: str = "") -> Path:
     """3-D scatter like Fig. 4.1: equilibria over (x_pst, p_ch) with V_d on the third axis, plus
     a (V_d, x_pst) class map."""
-    from .plots import _plt
+    from .plots import _plt, save
 
     plt = _plt()
     fig = plt.figure(figsize=(13, 5.2))
@@ -432,19 +432,14 @@ def figure_4_1(emap: EquilibriumMap, path: str | Path, title: str = "") -> Path:
     ax2.set_xlabel("x_pst [mm]")
     ax2.set_ylabel("V_d [dm^3]")
     ax2.set_title("class by (4.25): black stable, orange marginal, red unstable")
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return Path(path)
+    return save(fig, path, suptitle=title)
 
 
 def pitchfork_figure(model: M2, study: dict, path: str | Path, V_d_curves: Sequence[float], sims: list | None = None) -> Path:
     """Left: equilibrium stroke vs gas mass for several V_d (solid stable, dashed unstable).
     Middle: number of equilibria over (gas mass, V_d) with the fold lines and the cusp.
     Right (if ``sims``): closed-valve M2 runs started on both sides of an unstable equilibrium."""
-    from .plots import _plt
+    from .plots import _plt, save
 
     plt = _plt()
     ncol = 3 if sims else 2
@@ -487,7 +482,4 @@ def pitchfork_figure(model: M2, study: dict, path: str | Path, V_d_curves: Seque
         ax.set_title("M2, valves closed, from next to the unstable equilibrium")
         ax.legend(fontsize=7)
         ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return Path(path)
+    return save(fig, path)

@@ -6,14 +6,12 @@ from pathlib import Path
 
 import numpy as np
 
+from epcjax.plots import _plt, save
+
 
 def learning_curve(log: list[dict], path, title: str = "") -> Path:
     """Evaluation return (mean +/- std) over env steps."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _plt()
     rows = [r for r in log if np.isfinite(r.get("eval_return_mean", np.nan))]
     x = np.array([r["env_steps"] for r in rows], float)
     m = np.array([r["eval_return_mean"] for r in rows])
@@ -25,12 +23,7 @@ def learning_curve(log: list[dict], path, title: str = "") -> Path:
     ax.set_ylabel("evaluation return")
     ax.set_title(title)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return save(fig, path, dpi=90)
 
 
 def compare_curves(runs: dict, path, smc_return: float | None = None, title: str = "") -> Path:
@@ -38,11 +31,7 @@ def compare_curves(runs: dict, path, smc_return: float | None = None, title: str
     with SMC3's return as a horizontal line."""
     import csv
 
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _plt()
     fig, ax = plt.subplots(figsize=(8, 4.5))
     for label, csv_path in runs.items():
         try:
@@ -60,9 +49,4 @@ def compare_curves(runs: dict, path, smc_return: float | None = None, title: str
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return save(fig, path, dpi=90)

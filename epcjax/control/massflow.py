@@ -221,6 +221,14 @@ def measurement_model(U_sup, base: Params | None = None):
     return make_model("m0", params=params)
 
 
+def _check_periods(n_periods, n_skip) -> None:
+    """The averaging window of a measurement: n_periods >= 1 PWM periods, the first n_skip dropped."""
+    if isinstance(n_periods, bool) or not isinstance(n_periods, (int, np.integer)) or n_periods < 1:
+        raise ValueError(f"n_periods must be an integer >= 1, got {n_periods!r}")
+    if isinstance(n_skip, bool) or not isinstance(n_skip, (int, np.integer)) or not 0 <= n_skip < n_periods:
+        raise ValueError(f"n_skip must be an integer in [0, n_periods - 1] = [0, {n_periods - 1}], got {n_skip!r}")
+
+
 def measure_point(duty, dp, U_sup, T: float = 5e-3, n_periods: int = 3, n_skip: int = 2, base: Params | None = None,
                   config=None):  # fmt: skip
     """sigma_T/sigma_m of the small (se) and big (be) valve at one (t_s/T, Delta-p, U_sup):
@@ -229,10 +237,7 @@ def measure_point(duty, dp, U_sup, T: float = 5e-3, n_periods: int = 3, n_skip: 
     from ..solve import SolverConfig, solve
     from .loop import Metered
 
-    if isinstance(n_periods, bool) or not isinstance(n_periods, (int, np.integer)) or n_periods < 1:
-        raise ValueError(f"n_periods must be an integer >= 1, got {n_periods!r}")
-    if isinstance(n_skip, bool) or not isinstance(n_skip, (int, np.integer)) or not 0 <= n_skip < n_periods:
-        raise ValueError(f"n_skip must be an integer in [0, n_periods - 1] = [0, {n_periods - 1}], got {n_skip!r}")
+    _check_periods(n_periods, n_skip)
     model = measurement_model(U_sup, base)
     p = model.params
     d = p.disturbances
@@ -350,10 +355,7 @@ def mean_flow_on_m0(sigma, p_ch, U_sup, lut: ValveLUT | None = None, T: float = 
     from .base import Measurement
     from .loop import Metered
 
-    if isinstance(n_periods, bool) or not isinstance(n_periods, (int, np.integer)) or n_periods < 1:
-        raise ValueError(f"n_periods must be an integer >= 1, got {n_periods!r}")
-    if isinstance(n_skip, bool) or not isinstance(n_skip, (int, np.integer)) or not 0 <= n_skip < n_periods:
-        raise ValueError(f"n_skip must be an integer in [0, n_periods - 1] = [0, {n_periods - 1}], got {n_skip!r}")
+    _check_periods(n_periods, n_skip)
     model = measurement_model(U_sup, base)
     p = model.params
     d = p.disturbances

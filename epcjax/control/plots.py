@@ -7,20 +7,13 @@ from pathlib import Path
 
 import numpy as np
 
+from ..plots import _plt, save
 from .base import X100
 
 STYLE = {"LQ": dict(color="tab:blue"), "Hinf": dict(color="tab:green"), "SMC": dict(color="tab:red"),
          "SMCfull": dict(color="tab:orange"), "SMC1": dict(color="tab:blue"), "SMC2": dict(color="tab:green"),
          "SMC3": dict(color="tab:red"), "SMC4": dict(color="tab:purple"), "SMC1m1": dict(color="tab:blue"), "SMC3m1": dict(color="tab:red")}  # fmt: skip
 
-
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
 
 
 def control_figure(results: dict, path, title: str = "") -> Path:
@@ -55,10 +48,7 @@ def control_figure(results: dict, path, title: str = "") -> Path:
     ax[2].legend(loc="upper right", fontsize=8, ncol=5)
     if title:
         ax[0].set_title(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return Path(path)
+    return save(fig, path, dpi=110)
 
 
 def valve_characteristics_figure(lut, path, size: int, title: str = "") -> Path:
@@ -80,9 +70,4 @@ def valve_characteristics_figure(lut, path, size: int, title: str = "") -> Path:
         a.grid(alpha=0.3)
         a.legend(fontsize=7)
     a1.set_ylabel("sigma_T / sigma_m")
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return Path(path)
+    return save(fig, path, dpi=110, suptitle=title)
