@@ -112,7 +112,7 @@ def train_apg(model: str = "m2", out_dir=None, iterations: int = 200, batch: int
     def update(tp, opt_state, states, a_prev, key):
         k_loss, k_reset = jax.random.split(key)
         (loss, (st_f, a_f, ep_cost)), g = eqx.filter_value_and_grad(window_loss, has_aux=True)(tp, states, a_prev, k_loss)
-        gnorm = optax.global_norm(g)
+        gnorm = optax.tree.norm(g)
         ok = jnp.isfinite(gnorm)
         g = jax.tree_util.tree_map(lambda x: jnp.where(ok, x, 0.0), g)
         upd, new_opt = opt.update(g, opt_state, tp)
