@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import jax
 
-CPU_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+from epcjax.solve import _CPU_COMPILER_OPTIONS as CPU_OPTIONS  # one table for the package
 
 
 def jit(fn, **kw):

@@ -42,11 +42,7 @@ from ._validate import is_concrete
 from .inputs import Input, adapt_to_model
 from .models.base import PlantModel
 from .solve import SolverConfig, Trajectory, solve
-
-try:  # equinox.filter_jit semantics plus the solve's CPU compiler options (about half the compile time)
-    from .solve import _FilterJit as _jit
-except ImportError:  # pragma: no cover - an older plant without it
-    _jit = eqx.filter_jit
+from .solve import _FilterJit as _jit  # equinox.filter_jit semantics plus the solve's CPU compiler options
 
 # Fig. 4.2 / (4.39): the parameters and disturbances of the thesis' sensitivity analysis.
 FIG42_PARAMS: tuple[str, ...] = ("A_pst", "T_amb", "V_d", "k_pst", "m_pst", "p_amb")

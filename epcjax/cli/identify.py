@@ -6,9 +6,11 @@ import argparse
 from pathlib import Path
 
 from .sensitivity import add_solver_args, config_from
+from .simulate import THESIS_DEVIATION
+
+THESIS_FIG_3_7 = {m: THESIS_DEVIATION[m] for m in ("m1", "m2")}  # Fig. 3.7 vs the bench measurement [%]
 
 SIMPLIFY = {"m1": ("alpha", "k_pst", "mu_pst", "V_d"), "m2": ("alpha", "k_pst", "V_d", "Fl_scale")}
-THESIS_FIG_3_7 = {"m1": {"p_ch": 2.38, "x_pst": 3.43, "total": 4.18}, "m2": {"p_ch": 3.58, "x_pst": 14.46, "total": 14.90}}
 
 
 def register(sub) -> None:
