@@ -55,7 +55,7 @@ FACMIN = 0.2
 FACMAX = 6.0
 SAVE_WINDOW = 8  # at most this many output times per step (steps are capped to it): no inner loop
 INV_MAX_N = 24  # up to this size the stage solves use W^-1 (a matvec each), above an LU
-_EXPERIMENT = {"linsolve": "auto", "unroll": False}  # switches for the per-step benchmarks
+_EXPERIMENT = {"linsolve": "auto"}  # switch for the per-step benchmarks
 
 
 class Tableau(NamedTuple):
@@ -186,6 +186,16 @@ def _fd_jacobian(f, t, z, sparsity: Sparsity | None = None):
     return F[0], jnp.where(jnp.asarray(sparsity.pattern), J, 0.0)
 
 
+def _combine(coefs: np.ndarray, Ks: list, like):
+    """sum_j coefs[j] Ks[j] with the coefficients as constants (zeros skipped)."""
+    acc = None
+    for cf, k in zip(coefs, Ks):
+        if cf != 0.0:
+            term = float(cf) * k
+            acc = term if acc is None else acc + term
+    return jnp.zeros_like(like) if acc is None else acc
+
+
 def integrate(
     step_rhs: Callable,
     z0,
@@ -233,11 +243,8 @@ def integrate(
     ts = jnp.asarray(ts, dtype)
     nts = ts.shape[0]
     jumps = jnp.full((1,), jnp.inf, dtype) if jumps is None or jumps.shape[-1] == 0 else jnp.asarray(jumps, dtype)
-    A, C = jnp.asarray(tab.A, dtype), jnp.asarray(tab.C, dtype)
-    c, d = jnp.asarray(tab.c, dtype), jnp.asarray(tab.d, dtype)
     H = np.zeros((3, s))
     H[: tab.H.shape[0]] = tab.H
-    H = jnp.asarray(H, dtype)
     eye = jnp.eye(n, dtype=dtype)
     k_err = tab.error_order + 1.0
     beta1 = (pcoeff + icoeff) / k_err
@@ -287,23 +294,21 @@ def integrate(
             def solve(r):
                 return jax.scipy.linalg.lu_solve(lu, r)
 
-        K = jnp.zeros((s, n), dtype).at[0].set(solve(f0 + (d[0] * h) * ft))
-
-        AC = jnp.stack([A, C / h], axis=1)  # (s, 2, s): one product per stage for both sums
-
-        def stage(i, K):
-            ak, ck = AC[i] @ K
-            ti = jnp.clip(t + c[i] * h, t, t_stop)
-            r = f(ti, z + ak) + ck + (d[i] * h) * ft
-            return K.at[i].set(solve(r))
-
-        if _EXPERIMENT["unroll"]:
-            for i in range(1, s):
-                K = stage(i, K)
-        else:
-            K = jax.lax.fori_loop(1, s, stage, K)
-        err = K[s - 1]
-        z_new = z + A[s - 1] @ K + err
+        # The stages are unrolled with the tableau's coefficients as Python constants: the stage
+        # sums z + sum_j a_ij k_j and sum_j (C_ij / h) k_j then fuse with the vector field into
+        # one XLA kernel per stage. On the CPU the cost of a step is the number of kernels it
+        # launches, not arithmetic: against a fori_loop over the stages (dynamic tableau rows,
+        # a K.at[i].set per stage) this took M0 from ~40 to ~18 us per step (bench/solve.py).
+        Ks = [solve(f0 + (float(tab.d[0]) * h) * ft)]
+        for i in range(1, s):
+            ti = jnp.clip(t + float(tab.c[i]) * h, t, t_stop)
+            r = f(ti, z + _combine(tab.A[i, :i], Ks, z)) + _combine(tab.C[i, :i], Ks, z) / h
+            if not autonomous and tab.d[i] != 0.0:
+                r = r + (float(tab.d[i]) * h) * ft
+            Ks.append(solve(r))
+        err = Ks[s - 1]
+        z_new = z + _combine(tab.A[s - 1], Ks, z) + err
+        D = [_combine(H[m], Ks, z) for m in range(3)]  # dense-output polynomial coefficients
         # the step-size control is not differentiated (as in diffrax): derivatives are those of
         # the discretisation with its step sizes held fixed
         sc = atol + rtol * jnp.maximum(jnp.abs(z), jnp.abs(z_new))
@@ -311,20 +316,22 @@ def integrate(
         finite = jnp.isfinite(en) & jnp.all(jnp.isfinite(jax.lax.stop_gradient(z_new)))
         accept = finite & ((en <= 1.0) | fixed) & (st.result == SUCCESS)
 
-        # dense output on the save times inside (t, t_new]
-        D = H @ K
-
         ys = st.ys
-        n_saved = jnp.zeros((), st.save_index.dtype)
-        for j in range(SAVE_WINDOW if not fixed else 0):
-            k = st.save_index + j
-            kk = jnp.minimum(k, nts - 1)
-            valid = accept & (k < nts) & (ts[kk] <= t_new)
-            th = jnp.clip((ts[kk] - t) / h, 0.0, 1.0)
+        if not fixed:
+            # one scatter of the (up to SAVE_WINDOW) valid rows; the others go to a spare last row
+            # that is dropped at the end, so that every output row is written once (the
+            # checkpointed loop's reverse pass needs that; an out-of-bounds "drop" does not work
+            # there: equinox reads the cotangent back with a clamped index). Measured 85 -> 41 us
+            # per M0 step against eight predicated single-row writes, whose selects copied the
+            # whole buffer on every write.
+            ks = st.save_index + jnp.arange(SAVE_WINDOW, dtype=st.save_index.dtype)
+            kk = jnp.minimum(ks, nts - 1)
+            valid = accept & (ks < nts) & (ts[kk] <= t_new)
+            th = jnp.clip((ts[kk] - t) / h, 0.0, 1.0)[:, None]
             th1 = 1.0 - th
-            val = th1 * z + th * (z_new + th1 * (D[0] + th * (D[1] + th * D[2])))
-            ys = ys.at[kk].set(val, pred=valid)
-            n_saved = n_saved + valid.astype(n_saved.dtype)
+            vals = th1 * z + th * (z_new + th1 * (D[0] + th * (D[1] + th * D[2])))
+            ys = ys.at[jnp.where(valid, ks, nts)].set(vals)
+            n_saved = jnp.sum(valid, dtype=st.save_index.dtype)
         if fixed:  # fixed steps are not capped: save with a loop
             def save_cond(ss):
                 k, _ = ss
@@ -378,9 +385,10 @@ def integrate(
     zero = jnp.asarray(0, jnp.int32)
     init = _State(
         t=t0, z=z0, h=jnp.asarray(h_fixed if fixed else dt0, dtype), prev_inv_err=jnp.asarray(1.0, dtype),
-        prev_rejected=jnp.asarray(False), save_index=zero, ys=jnp.full((nts, n), jnp.inf, dtype),
+        prev_rejected=jnp.asarray(False), save_index=zero,
+        ys=jnp.full((nts + (0 if fixed else 1), n), jnp.inf, dtype),
         num_steps=zero, num_accepted=zero, num_rejected=zero, result=jnp.asarray(SUCCESS, jnp.int32),
     )  # fmt: skip
     final = eqxi.while_loop(cond, body, init, max_steps=max_steps, buffers=lambda st: st.ys, kind=kind)
     result = jnp.where(final.t >= t1, SUCCESS, jnp.where(final.result != SUCCESS, final.result, MAX_STEPS))
-    return Result(final.ys, final.z, final.t, final.num_steps, final.num_accepted, final.num_rejected, result)
+    return Result(final.ys[:nts], final.z, final.t, final.num_steps, final.num_accepted, final.num_rejected, result)

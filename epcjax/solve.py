@@ -276,10 +276,13 @@ def _solve_impl(model, inputs, y0, t0, t1, ts, config: SolverConfig, progress: b
 
 class _FilterJit:
     """`equinox.filter_jit` semantics (arrays traced, everything else static and hashed), on a
-    ``jax.jit`` that takes compiler options: on the CPU the solve compiles with XLA's elemental
-    emitters (``xla_cpu_use_fusion_emitters=False``), which halves its compile time (M0 with
-    Rodas5P: 16 -> 9 s on the shared 2-core machine) at the same run time (bench/compile_time.py).
-    Inside an outer ``jit`` it inlines like any jitted function.
+    ``jax.jit`` that takes compiler options: on the CPU the diffrax solves (Kvaerno, the hybrid
+    hard mode) compile with XLA's elemental emitters (``xla_cpu_use_fusion_emitters=False``),
+    which halves their compile time at the same run time, while the Rosenbrock fast path keeps
+    XLA's default fusion emitters, which run it ~1.5x faster (M0 clutching, Rodas5P: 0.052 against
+    0.077 s, compile 3.0 against 1.6 s; bench/compile_time.py). ``options`` is a dict or a
+    function of the call's arguments returning one. Inside an outer ``jit`` it inlines like any
+    jitted function.
 
     Fails safe: whether the call is top-level (JAX allows compiler options only there) is asked
     of a private JAX function (``jax._src.core.trace_state_clean``); if that is missing or
@@ -294,12 +297,13 @@ class _FilterJit:
         self.options_disabled = False
         self._jitted = {}
 
-    def _get(self, top_level: bool = True):
+    def _get(self, top_level: bool = True, args=()):
         # compiler options are only allowed on a top-level jit (not inside jit/vmap/grad traces)
-        use = top_level and not self.options_disabled and jax.default_backend() == "cpu" and bool(self.options)
-        key = (jax.default_backend(), use)
+        options = self.options(*args) if callable(self.options) else self.options
+        use = top_level and not self.options_disabled and jax.default_backend() == "cpu" and bool(options)
+        key = (jax.default_backend(), tuple(sorted(options.items())) if use else None)
         if key not in self._jitted:
-            opts = dict(self.options) if use else None
+            opts = dict(options) if use else None
 
             def call(dynamic, static):
                 treedef, static_leaves = static
@@ -330,21 +334,17 @@ class _FilterJit:
         msg = str(exc)
         return "compiler_options" in msg or "compile option" in msg
 
-    @property
-    def _cached(self):
-        return self._get()
-
     def _run(self, method: str, args):
         dynamic, static = self._split(args)
         top = self._top_level()
-        fn = self._get(top)
+        fn = self._get(top, args)
         try:
             return getattr(fn, method)(dynamic, static) if method else fn(dynamic, static)
         except Exception as exc:
             if not (top and not self.options_disabled and self._rejects_options(exc)):
                 raise
             self.options_disabled = True
-            fn = self._get(False)
+            fn = self._get(False, args)
             return getattr(fn, method)(dynamic, static) if method else fn(dynamic, static)
 
     def __call__(self, *args):
@@ -357,7 +357,16 @@ class _FilterJit:
 _CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 # the private JAX function telling whether no trace is active (jit/vmap/grad): (module, name)
 _TRACE_STATE_CLEAN = ("jax._src.core", "trace_state_clean")
-_solve_jit = _FilterJit(_solve_impl)
+
+
+def _solve_options(model, inputs, y0, t0, t1, ts, config, progress, event=None) -> dict:
+    """The CPU compiler options of a solve: none (XLA's defaults) on the Rosenbrock fast path,
+    `_CPU_COMPILER_OPTIONS` on the diffrax paths (see `_FilterJit`)."""
+    fast = config.solver in ROSENBROCK and event is None and not progress and config.adjoint != "direct"
+    return {} if fast else _CPU_COMPILER_OPTIONS
+
+
+_solve_jit = _FilterJit(_solve_impl, options=_solve_options)
 
 
 def _check_y0(model: PlantModel, y0) -> None:

@@ -172,6 +172,24 @@ def _double(m, x):
     return m.k * x
 
 
+def _with_options(fj) -> bool:
+    return any(key[1] is not None for key in fj._jitted)
+
+
+def test_solve_compiler_options_per_path():
+    """The Rosenbrock fast path compiles with XLA's defaults, the diffrax paths with the
+    elemental emitters (`epcjax.solve._solve_options`)."""
+    import importlib
+
+    solve_mod = importlib.import_module("epcjax.solve")
+    args = (None, None, None, 0.0, 1.0, None)
+    assert solve_mod._solve_options(*args, epcjax.SolverConfig(), False) == {}
+    for cfg, progress in ((epcjax.SolverConfig(solver="kvaerno5"), False), (epcjax.SolverConfig(), True),
+                          (epcjax.SolverConfig(adjoint="direct"), False)):  # fmt: skip
+        assert solve_mod._solve_options(*args, cfg, progress) == solve_mod._CPU_COMPILER_OPTIONS
+    assert solve_mod._solve_options(*args, epcjax.SolverConfig(), False, object()) == solve_mod._CPU_COMPILER_OPTIONS
+
+
 def test_filter_jit_compiler_options_fail_safe(monkeypatch):
     """`epcjax.solve._FilterJit` (compiler options through the private jax._src.core
     trace_state_clean) gives the right result on every path: top level with options, nested in a
@@ -186,13 +204,13 @@ def test_filter_jit_compiler_options_fail_safe(monkeypatch):
     m, x = _Gain(jnp.asarray(3.0)), jnp.arange(4.0)
     f = _FilterJit(_double)
     assert np.array_equal(f(m, x), 3.0 * x) and not f.options_disabled
-    assert (jax.default_backend(), True) in f._jitted  # the options jit was used at the top level
+    assert _with_options(f)  # the options jit was used at the top level
     assert np.array_equal(jax.jit(lambda k: f(_Gain(k), x))(2.0), 2.0 * x)
     assert np.array_equal(jax.vmap(lambda k: f(_Gain(k), x))(jnp.ones(2)), np.ones((2, 1)) * x)
 
     monkeypatch.setattr(solve_mod, "_TRACE_STATE_CLEAN", ("jax._src.core", "no_such_function"))
     g = _FilterJit(_double)  # the private API gone: no options, same result
-    assert np.array_equal(g(m, x), 3.0 * x) and (jax.default_backend(), True) not in g._jitted
+    assert np.array_equal(g(m, x), 3.0 * x) and not _with_options(g)
     monkeypatch.undo()
 
     monkeypatch.setattr(_FilterJit, "_top_level", staticmethod(lambda: True))  # nested seen as top level
