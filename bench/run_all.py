@@ -163,8 +163,11 @@ def summary(runs: list[dict]) -> str:
             got = [e for e in envs if e["model"] == model and e["batch"] == 1024]
             if got:
                 best = max(got, key=lambda e: e["env_steps_per_s"])
-                targets.append((name, f"{best['env_steps_per_s']:.3g} env steps/s ({best['core'] or 'default'})",
-                                best["env_steps_per_s"] >= need))  # fmt: skip
+                default = next((e for e in got if not e["core"] or e["core"] in ({"action": "sigma"},)), None)
+                txt = f"{best['env_steps_per_s']:.3g} env steps/s ({best['core'] or 'default'})"
+                if default is not None and default is not best:
+                    txt += f"; the registered default configuration: {default['env_steps_per_s']:.3g}"
+                targets.append((name, txt, best["env_steps_per_s"] >= need))  # fmt: skip
             else:
                 e = tp.get("env_like", {}).get(model)
                 ok = [r for r in (e or {}).get("rows", []) if r["failures"] == 0 and r["max_scaled_error"] < 1e-3]
@@ -202,9 +205,14 @@ def summary(runs: list[dict]) -> str:
             notes.append("Fixed steps are refused for M0 (ValueError); its env-like rows are measured with the guard "
                          "lifted, to show why (divergence on the valve contacts; docs/performance.md).")
     if gr:
-        notes.append(f"Gradients measured at {gr['machine']['date']} (load {gr['machine']['load_avg_1min']:.1f}); the "
-                     "vmapped jax.jacfwd path is ~7x slower than the same six jvps in a lax.map (an open problem "
-                     "of the forward-mode tangent batching in the Rosenbrock loop).")
+        t = gr["timings"]
+        jf, lm = t["epcjax S(t), jacfwd, 6 params"]["median_s"], t["epcjax S(t), 6 jvps in lax.map"]["median_s"]
+        notes.append(f"Gradients measured at {gr['machine']['date']} (load {gr['machine']['load_avg_1min']:.1f}); "
+                     f"jax.jacfwd (vmapped tangents) {jf:.2f} s against six jvps in a lax.map {lm:.2f} s. Why S(t) "
+                     "and the gradient stay far above 3x / 4x a solve: docs/performance.md.")
+    if tp:
+        notes.append("The CVODES loop rates are measured once per model in the throughput run and are as noisy as the "
+                     "machine: compare them with the single-run CVODES medians of the head-to-head above.")
     if notes:
         L += ["", "Notes:", ""] + [f"- {n}" for n in notes]
     if not runs:

@@ -274,6 +274,8 @@ def integrate(
             t_stop = jnp.where(lands & (nxt <= t1), jnp.nextafter(t_end, -jnp.inf), t_new)
             t_stop = jnp.maximum(t_stop, t)
         f = step_rhs(t, t_stop)
+        # (reusing f0 and J after a rejection, same t and z, was tried: no gain, the lax.cond
+        # costs what the skipped evaluations save)
         f0, J = _fd_jacobian(f, t, z, sparsity)
         if autonomous:
             ft = jnp.zeros_like(f0)

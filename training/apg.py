@@ -58,9 +58,17 @@ def env_config(model: str) -> dict:
 def train_apg(model: str = "m2", out_dir=None, iterations: int = 200, batch: int = 32, horizon: int = 50,
               episode_steps: int = 300, lr: float = 1e-3, clip: float = 1.0, w_du: float = 0.5, hidden=(64, 64),
               seed: int = 0, eval_every: int = 20, eval_episodes: int = 8, progress: bool = True,
-              env_kwargs: dict | None = None) -> dict:  # fmt: skip
+              env_kwargs: dict | None = None, residual: str | None = None, residual_scale: float = 0.5,
+              residual_mode: str = "action", w_residual: float = 0.0, residual_causal: bool = False) -> dict:  # fmt: skip
     """Train by BPTT; returns ``{"policy", "log", "wall_s", "compile_s", ...}`` and, with
-    ``out_dir``, writes ``log.csv``, ``checkpoint/``, ``best/`` and ``train.json``."""
+    ``out_dir``, writes ``log.csv``, ``checkpoint/``, ``best/`` and ``train.json``.
+
+    ``residual``: a Table 5.1 SMC tuning (e.g. ``"SMC3"``): train a `training.residual`
+    correction on top of that SMC (starting from an exact zero correction) instead of a policy
+    from scratch, added to its action or to its reference (``residual_mode``);
+    ``residual_scale`` bounds the correction (action units / X100) and ``w_residual`` adds
+    w_residual * mlp(obs)^2 per step to the cost (a correction only where it pays);
+    ``residual_causal`` hides the future reference from the correction."""
     from tqdm.auto import tqdm
 
     from envs.gym_env import build
@@ -76,6 +84,7 @@ def train_apg(model: str = "m2", out_dir=None, iterations: int = 200, batch: int
     _check_real("lr", lr, positive=True)
     _check_real("clip", clip, positive=True)
     _check_real("w_du", w_du, positive=False)
+    _check_real("w_residual", w_residual, positive=False)
     if episode_steps % horizon:
         raise ValueError(f"episode_steps ({episode_steps}) must be a multiple of horizon ({horizon})")
     kw = env_config(model) if env_kwargs is None else dict(env_kwargs)
@@ -83,11 +92,22 @@ def train_apg(model: str = "m2", out_dir=None, iterations: int = 200, batch: int
     key = jax.random.PRNGKey(seed)
     key, k_pol, k_env = jax.random.split(key, 3)
     policy = MLPPolicy.init(k_pol, core.obs_dim, core.action_dim, hidden=hidden, squash="tanh")
-    # only the weights and biases are trained (the observation normalisation stays fixed)
+    if residual is not None:
+        from . import residual as R
+
+        policy = R.make(core, params, R.zero_output(policy), base=residual, scale=residual_scale, mode=residual_mode,
+                        causal=residual_causal)
+    # only the MLP's weights and biases are trained (the observation normalisation and the
+    # residual's baseline stay fixed)
+    mlp_of = (lambda p: p.mlp) if residual is not None else (lambda p: p)  # noqa: E731
     filt = jax.tree_util.tree_map(lambda _: False, policy)
-    filt = eqx.tree_at(lambda p: (p.weights, p.biases), filt, (jax.tree_util.tree_map(lambda _: True, policy.weights),
-                                                                jax.tree_util.tree_map(lambda _: True, policy.biases)))  # fmt: skip
+    filt = eqx.tree_at(lambda p: (mlp_of(p).weights, mlp_of(p).biases), filt,
+                       (jax.tree_util.tree_map(lambda _: True, mlp_of(policy).weights),
+                        jax.tree_util.tree_map(lambda _: True, mlp_of(policy).biases)))  # fmt: skip
     train_p, static_p = eqx.partition(policy, filt)
+
+    def act(pol, obs, state):
+        return pol(None, obs, state) if residual is not None else pol(obs)
     opt = optax.chain(optax.clip_by_global_norm(clip), optax.adam(lr))
     opt_state = opt.init(train_p)
     reset_b = jax.vmap(core.reset, in_axes=(0, None))
@@ -98,9 +118,11 @@ def train_apg(model: str = "m2", out_dir=None, iterations: int = 200, batch: int
 
         def body(c, k):
             st, ap = c
-            a = jax.vmap(pol)(st.obs)
+            a = jax.vmap(lambda o, s: act(pol, o, s))(st.obs, st)
             obs, st2, r, te, tr, info = trans_b(jax.random.split(k, batch), st, a, params)
             cost = -r + w_du * jnp.sum((a - ap) ** 2, axis=-1)
+            if residual is not None and w_residual > 0:
+                cost = cost + w_residual * jnp.sum(jax.vmap(pol.correction)(st.obs) ** 2, axis=-1)
             return (st2, a), cost
 
         (st_f, a_f), costs = jax.lax.scan(body, (states, a_prev), jax.random.split(key, horizon))
@@ -137,6 +159,10 @@ def train_apg(model: str = "m2", out_dir=None, iterations: int = 200, batch: int
     meta = {"algo": "apg", "model": model, "env_id": f"epcjax/Clutch{model.upper()}-v0", "env_kwargs": {k: (v if isinstance(v, (int, float, str, bool)) else repr(v)) for k, v in kw.items()},
             "iterations": iterations, "batch": batch, "horizon": horizon, "episode_steps": episode_steps, "lr": lr,
             "clip": clip, "w_du": w_du, "hidden": list(hidden), "seed": seed}  # fmt: skip
+    if residual is not None:
+        meta.update(residual=residual, residual_scale=float(residual_scale), residual_mode=residual_mode,
+                    w_residual=float(w_residual), residual_causal=bool(residual_causal),
+                    privileged="true state (SMC part)")
     log = []
     best, best_pol = -np.inf, None
     start = time.perf_counter()
@@ -145,7 +171,7 @@ def train_apg(model: str = "m2", out_dir=None, iterations: int = 200, batch: int
 
     def evaluate_now(it):
         pol = eqx.combine(train_p, static_p)
-        ret = eval_return(core, eval_params, ObsPolicy(pol), eval_keys)
+        ret = eval_return(core, eval_params, pol if residual is not None else ObsPolicy(pol), eval_keys)
         return float(np.mean(ret)), float(np.std(ret)), pol
 
     m, s_, pol0 = evaluate_now(0)
@@ -170,13 +196,13 @@ def train_apg(model: str = "m2", out_dir=None, iterations: int = 200, batch: int
                 if m > best:
                     best, best_pol = m, pol
                     if out is not None:
-                        save(pol, out / "best", dict(meta, best_iteration=it, best_return=m))
+                        save(mlp_of(pol), out / "best", dict(meta, best_iteration=it, best_return=m))
             log.append(row)
             bar.update(1)
             bar.set_postfix(loss=f"{loss:.3f}", g=f"{float(gnorm):.2g}")
             if out is not None and (it % eval_every == 0 or it == iterations):
                 _write_csv(out / "log.csv", log)
-                save(eqx.combine(train_p, static_p), out / "checkpoint", dict(meta, iteration=it))
+                save(mlp_of(eqx.combine(train_p, static_p)), out / "checkpoint", dict(meta, iteration=it))
     wall = time.perf_counter() - start
     policy = eqx.combine(train_p, static_p)
     evals = [r["eval_return_mean"] for r in log if np.isfinite(r["eval_return_mean"])]

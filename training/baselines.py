@@ -25,7 +25,8 @@ class SMCPolicy(eqx.Module):
     ctrl: eqx.Module
     smoothing: Smoothing = DEFAULT
 
-    def __call__(self, key, obs, state: EnvState):
+    def __call__(self, key, obs, state: EnvState, dr=0.0):
+        """The action; ``dr`` [m] offsets the reference the SMC tracks (`training.residual`)."""
         from epcjax.control.base import Measurement, flow_limits
         from epcjax.control.loop import true_estimate
         from epcjax.models import make_model
@@ -36,9 +37,13 @@ class SMCPolicy(eqx.Module):
         truth = true_estimate(plant, state.y[:n], t)
         m = state.meas
         meas = Measurement(t=t, x_pst=m[0], p_ch=m[1], U_sup=m[3], p_sup=m[2])
-        cmd, _ = self.ctrl(jnp.zeros(()), truth, state.ref(t), meas, TS)
+        ref = state.ref(t)
+        ref = eqx.tree_at(lambda r: r.r, ref, ref.r + dr)
+        cmd, _ = self.ctrl(jnp.zeros(()), truth, ref, meas, TS)
         lo, hi = flow_limits(make_model("m2"), m[1], m[2])
-        a = jnp.where(cmd.sigma >= 0, cmd.sigma / hi, cmd.sigma / (-lo))
+        # the denominator is selected before dividing: at p_ch = p_amb the exhaust limit lo is 0,
+        # and a division in an unselected branch (0/0) would put NaN into gradients through here
+        a = cmd.sigma / jnp.maximum(jnp.where(cmd.sigma >= 0, hi, -lo), 1e-12)
         return jnp.reshape(a, (1,))
 
 

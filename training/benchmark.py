@@ -35,16 +35,24 @@ def m0_env(n_sub: int = 5):
     return build("m0", action="flow", n_sub=n_sub)
 
 
-def load_policies(checkpoints: dict) -> dict:
-    """``{name: ObsPolicy}`` from ``{name: checkpoint dir}`` (missing ones are skipped)."""
+def load_policies(checkpoints: dict, core=None, params=None) -> dict:
+    """``{name: (policy, meta)}`` from ``{name: checkpoint dir}`` (missing ones are skipped):
+    an `ObsPolicy`, or for a residual checkpoint (``meta["residual"]``) the
+    `training.residual.ResidualPolicy` on ``core`` (its SMC part needs the env)."""
     from .policy import load
+    from .residual import wrap
 
     out = {}
     for name, path in checkpoints.items():
         if path is None:
             continue
         pol, meta = load(path)
-        out[name] = (ObsPolicy(pol), meta)
+        if meta.get("residual"):
+            if core is None:
+                raise ValueError(f"checkpoint {name!r} is a residual policy: load_policies needs the env core and params")
+            out[name] = (wrap(core, params, pol, meta), meta)
+        else:
+            out[name] = (ObsPolicy(pol), meta)
     return out
 
 
@@ -57,7 +65,7 @@ def run_benchmark(checkpoints: dict, out_dir=None, n_plants: int = 4, randomize:
     policies = {}
     if include_smc:
         policies["SMC3"] = (smc_policy(core, params, name="SMC3"), {"algo": "smc", "privileged": "true state"})
-    policies.update(load_policies(checkpoints))
+    policies.update(load_policies(checkpoints, core, params))
     settings = {
         "nominal": (params, jax.random.split(jax.random.PRNGKey(0), 1)),
         "randomized": (params.replace(randomize=randomize, noise=noise),
@@ -68,7 +76,7 @@ def run_benchmark(checkpoints: dict, out_dir=None, n_plants: int = 4, randomize:
                "t_max": t_max, "policies": {}}  # fmt: skip
     logs = {}
     for name, (pol, meta) in policies.items():
-        results["policies"][name] = {"meta": {k: v for k, v in meta.items() if k in ("algo", "env_id", "library",
+        results["policies"][name] = {"meta": {k: v for k, v in meta.items() if k in ("algo", "env_id", "library", "residual",
                                                                                     "privileged", "model")}}  # fmt: skip
         for sname, (p, keys) in settings.items():
             if name == "SMC3" and sname == "randomized":

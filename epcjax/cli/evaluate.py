@@ -40,11 +40,17 @@ def run(args: argparse.Namespace) -> int:
     if pol.weights[0].shape[0] != core.obs_dim:
         raise SystemExit(f"the policy expects {pol.weights[0].shape[0]} observations, the {args.model} env gives {core.obs_dim}")
     keys = jax.random.split(jax.random.PRNGKey(0), args.seeds)
-    ev = evaluate_tests(core, params, ObsPolicy(pol), keys, t_max=3.0 if args.quick else None,
+    if meta.get("residual"):  # SMC + learned correction (training.residual)
+        from training.residual import wrap
+
+        policy = wrap(core, params, pol, meta)
+    else:
+        policy = ObsPolicy(pol)
+    ev = evaluate_tests(core, params, policy, keys, t_max=3.0 if args.quick else None,
                         progress=not args.no_progress, desc=meta.get("algo", "policy"))  # fmt: skip
     out = Path(args.out) if args.out else Path(args.checkpoint) / "eval"
     out.mkdir(parents=True, exist_ok=True)
-    name = meta.get("algo", "policy").upper()
+    name = meta.get("algo", "policy").upper() + (f"+{meta['residual']}" if meta.get("residual") else "")
     res = {"settings": {"eval": {"randomize": args.randomize, "noise": args.noise, "members": args.seeds}},
            "policies": {name: {"eval": {"summary": summarize(ev["members"]), "wall_s": ev["wall_s"]}}}}  # fmt: skip
     (out / "eval.json").write_text(json.dumps(res, indent=2, default=_json))

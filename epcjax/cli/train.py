@@ -23,6 +23,17 @@ def register(sub) -> None:
     p.add_argument("--randomize", type=float, default=0.0,
                    help="domain randomisation in [0, 1] of V_d, the clutch characteristic scale, friction, IC2 (default 0)")
     p.add_argument("--noise", type=float, default=0.0, help="sensor noise factor on Table 2.7 (default 0)")
+    p.add_argument("--residual", default=None, metavar="SMC",
+                   help="APG: train a correction on top of this Table 5.1 SMC tuning (e.g. SMC3) instead of a policy "
+                   "from scratch (training.residual)")
+    p.add_argument("--residual-scale", type=float, default=0.5,
+                   help="APG --residual: largest correction, in action units (default 0.5)")
+    p.add_argument("--residual-mode", choices=("action", "reference"), default="action",
+                   help="APG --residual: add the correction to the SMC's action or to the reference it tracks")
+    p.add_argument("--w-residual", type=float, default=0.0,
+                   help="APG --residual: cost weight of the squared correction per step (default 0)")
+    p.add_argument("--residual-causal", action="store_true",
+                   help="APG --residual: hide the future reference (preview) from the correction")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
     p.add_argument("--out", default="epcjax-out/train", help="output directory (default epcjax-out/train)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -37,6 +48,8 @@ def run(args: argparse.Namespace) -> int:
     model = args.env.lower().split("clutch")[-1][:2] if "clutch" in args.env.lower() else args.env.lower()
     if model not in ("m0", "m1", "m2"):
         raise SystemExit(f"--env must be epcjax/ClutchM0-v0, epcjax/ClutchM1-v0 or epcjax/ClutchM2-v0, got {args.env!r}")
+    if args.residual is not None and args.algo != "apg":
+        raise SystemExit("--residual trains with --algo apg")
     if args.algo == "ppo":
         try:
             from training.ppo import train_ppo
@@ -57,7 +70,10 @@ def run(args: argparse.Namespace) -> int:
 
         env_kw = dict(env_config(model), randomize=args.randomize, noise=args.noise)
         res = train_apg(model, out_dir=out, env_kwargs=env_kw, iterations=args.iterations, batch=args.num_envs, horizon=args.horizon,
-                        lr=1e-3 if args.lr is None else args.lr, seed=args.seed, progress=not args.no_progress)  # fmt: skip
+                        lr=1e-3 if args.lr is None else args.lr, seed=args.seed, progress=not args.no_progress,
+                        residual=args.residual, residual_scale=args.residual_scale,
+                        residual_mode=args.residual_mode, w_residual=args.w_residual,
+                        residual_causal=args.residual_causal)  # fmt: skip
     from training.plots import learning_curve
 
     png = learning_curve(res["log"], out / "learning_curve.png", title=f"{args.algo.upper()} on {args.env}")

@@ -1,0 +1,92 @@
+"""A residual policy: the SMC baseline plus a learned correction, a = clip(a_SMC + c * mlp(obs)).
+
+Residual policy learning (Silver et al. 2018; Johannink et al. 2019): the learned part starts at
+zero (its last layer is zeroed), so training starts from the baseline's behaviour and can only
+improve the training objective from there, instead of rediscovering a stabilising controller
+from scratch as the plain PPO and BPTT policies must. Here the base is the thesis' SMC (5.16)-
+(5.19) with a Table 5.1 tuning (`training.baselines.SMCPolicy`, full-state feedback, as the SMC3
+baseline itself), the correction is an `training.policy.MLPPolicy` with a tanh output scaled by
+``scale`` (a fraction of sigma_max(p) / |sigma_min(p)|, the env's ``"flow"``/``"sigma"`` action)
+that reads the observation. It is trained by BPTT (`training.apg.train_apg` with
+``residual="SMC3"``) on the smooth M2 or M1 plant and evaluated on M0 like the others.
+
+A checkpoint stores the MLP (`training.policy.save`) with ``meta["residual"]`` (the SMC tuning)
+and ``meta["residual_scale"]``; `wrap` rebuilds the policy for any env core.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+
+from .policy import MLPPolicy
+
+
+MODES = ("action", "reference")
+
+
+class ResidualPolicy(eqx.Module):
+    """The SMC baseline with a learned correction, in one of two places (``mode``):
+
+    * ``"action"``: ``clip(base(key, obs, state) + scale * mlp(obs), -1, 1)``;
+    * ``"reference"``: the SMC tracks ``x_ref + scale * X100 * mlp(obs)`` (a learned reference
+      shaping; the sliding-mode loop does not fight it as it fights an additive action).
+
+    Attributes:
+        base: the baseline `training.baselines.SMCPolicy`.
+        mlp: the learned correction (tanh output in [-1, 1]).
+        scale: the correction's largest magnitude: action units [-] or a fraction of X100 (static).
+        mode: ``"action"`` or ``"reference"`` (static).
+        preview: ``(start, stop)`` of the reference preview in the observation, or ``None``
+            (static). When set, the correction does not see the future reference: the preview
+            entries after the first are replaced by the current reference. A correction that
+            sees the next jump moves the piston before it, which leaves the +/-5 % band at the
+            end of a ramp and so voids T1..T5 (Section 5.6); the SMC itself is causal.
+    """
+
+    base: eqx.Module
+    mlp: MLPPolicy
+    scale: float = eqx.field(static=True, default=0.5)
+    mode: str = eqx.field(static=True, default="action")
+    preview: tuple | None = eqx.field(static=True, default=None)
+
+    def correction(self, obs):
+        """The learned correction in [-1, 1] (before ``scale``)."""
+        if self.preview is not None:
+            a, b = self.preview
+            obs = obs.at[a + 1 : b].set(obs[a])
+        return self.mlp(obs)
+
+    def __call__(self, key, obs, state):
+        if self.mode == "reference":
+            from epcjax.control.base import X100
+
+            return self.base(key, obs, state, dr=self.scale * X100 * self.correction(obs)[0])
+        return jnp.clip(self.base(key, obs, state) + self.scale * self.correction(obs), -1.0, 1.0)
+
+
+def zero_output(mlp: MLPPolicy) -> MLPPolicy:
+    """``mlp`` with its last layer zeroed: an exact zero correction (the baseline) at the start."""
+    return eqx.tree_at(lambda p: (p.weights[-1], p.biases[-1]), mlp,
+                       (jnp.zeros_like(mlp.weights[-1]), jnp.zeros_like(mlp.biases[-1])))  # fmt: skip
+
+
+def make(core, params, mlp: MLPPolicy, base: str = "SMC3", scale: float = 0.5, mode: str = "action",
+         causal: bool = False) -> ResidualPolicy:
+    """The residual policy on ``core`` (an env with the ``"flow"``/``"sigma"`` action);
+    ``causal``: hide the future reference from the correction (`ResidualPolicy.preview`)."""
+    from .baselines import smc_policy
+
+    if mode not in MODES:
+        raise ValueError(f"residual mode must be one of {MODES}, got {mode!r}")
+    if not (isinstance(scale, (int, float)) and 0.0 < float(scale) <= 2.0):
+        raise ValueError(f"residual scale must be in (0, 2] (action units or X100), got {scale!r}")
+    names = core.obs_names()
+    preview = (names.index("ref_0"), names.index("ref_0") + core.n_preview) if causal else None
+    return ResidualPolicy(smc_policy(core, params, name=base), mlp, float(scale), mode, preview)
+
+
+def wrap(core, params, mlp: MLPPolicy, meta: dict) -> ResidualPolicy:
+    """The policy of a residual checkpoint (``meta`` from `training.policy.load`) on ``core``."""
+    return make(core, params, mlp, base=meta["residual"], scale=float(meta["residual_scale"]),
+                mode=meta.get("residual_mode", "action"), causal=bool(meta.get("residual_causal", False)))
