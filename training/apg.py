@@ -59,7 +59,8 @@ def train_apg(model: str = "m2", out_dir=None, iterations: int = 200, batch: int
               episode_steps: int = 300, lr: float = 1e-3, clip: float = 1.0, w_du: float = 0.5, hidden=(64, 64),
               seed: int = 0, eval_every: int = 20, eval_episodes: int = 8, progress: bool = True,
               env_kwargs: dict | None = None, residual: str | None = None, residual_scale: float = 0.5,
-              residual_mode: str = "action", w_residual: float = 0.0, residual_causal: bool = False) -> dict:  # fmt: skip
+              residual_mode: str = "action", w_residual: float = 0.0, residual_causal: bool = False,
+              residual_preview_keep: int | None = None) -> dict:  # fmt: skip
     """Train by BPTT; returns ``{"policy", "log", "wall_s", "compile_s", ...}`` and, with
     ``out_dir``, writes ``log.csv``, ``checkpoint/``, ``best/`` and ``train.json``.
 
@@ -68,7 +69,8 @@ def train_apg(model: str = "m2", out_dir=None, iterations: int = 200, batch: int
     from scratch, added to its action or to its reference (``residual_mode``);
     ``residual_scale`` bounds the correction (action units / X100) and ``w_residual`` adds
     w_residual * mlp(obs)^2 per step to the cost (a correction only where it pays);
-    ``residual_causal`` hides the future reference from the correction."""
+    ``residual_causal`` hides the future reference from the correction, ``residual_preview_keep``
+    shows it only the first that many preview samples."""
     from tqdm.auto import tqdm
 
     from envs.gym_env import build
@@ -96,7 +98,7 @@ def train_apg(model: str = "m2", out_dir=None, iterations: int = 200, batch: int
         from . import residual as R
 
         policy = R.make(core, params, R.zero_output(policy), base=residual, scale=residual_scale, mode=residual_mode,
-                        causal=residual_causal)
+                        causal=residual_causal, preview_keep=residual_preview_keep)
     # only the MLP's weights and biases are trained (the observation normalisation and the
     # residual's baseline stay fixed)
     mlp_of = (lambda p: p.mlp) if residual is not None else (lambda p: p)  # noqa: E731
@@ -162,6 +164,7 @@ def train_apg(model: str = "m2", out_dir=None, iterations: int = 200, batch: int
     if residual is not None:
         meta.update(residual=residual, residual_scale=float(residual_scale), residual_mode=residual_mode,
                     w_residual=float(w_residual), residual_causal=bool(residual_causal),
+                    residual_preview_keep=residual_preview_keep,
                     privileged="true state (SMC part)")
     log = []
     best, best_pol = -np.inf, None

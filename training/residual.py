@@ -22,7 +22,7 @@ import jax.numpy as jnp
 from .policy import MLPPolicy
 
 
-MODES = ("action", "reference")
+MODES = ("action", "reference", "gain")
 
 
 class ResidualPolicy(eqx.Module):
@@ -30,16 +30,19 @@ class ResidualPolicy(eqx.Module):
 
     * ``"action"``: ``clip(base(key, obs, state) + scale * mlp(obs), -1, 1)``;
     * ``"reference"``: the SMC tracks ``x_ref + scale * X100 * mlp(obs)`` (a learned reference
-      shaping; the sliding-mode loop does not fight it as it fights an additive action).
+      shaping; the sliding-mode loop does not fight it as it fights an additive action);
+    * ``"gain"``: the SMC tracks ``x_ref (1 + scale * mlp(obs))``: the same shaping in proportion
+      to the reference, so a zero reference stays zero (the piston is let go completely).
 
     Attributes:
         base: the baseline `training.baselines.SMCPolicy`.
         mlp: the learned correction (tanh output in [-1, 1]).
         scale: the correction's largest magnitude: action units [-] or a fraction of X100 (static).
         mode: ``"action"`` or ``"reference"`` (static).
-        preview: ``(start, stop)`` of the reference preview in the observation, or ``None``
-            (static). When set, the correction does not see the future reference: the preview
-            entries after the first are replaced by the current reference. A correction that
+        preview: ``(start, stop, keep)``: the reference preview's slice of the observation and
+            how many of its samples the correction sees, or ``None`` (all) (static). The
+            samples after the first ``keep`` are replaced by the last one kept (``keep = 1``:
+            the correction does not see the future reference at all). A correction that
             sees the next jump moves the piston before it, which leaves the +/-5 % band at the
             end of a ramp and so voids T1..T5 (Section 5.6); the SMC itself is causal.
     """
@@ -53,11 +56,16 @@ class ResidualPolicy(eqx.Module):
     def correction(self, obs):
         """The learned correction in [-1, 1] (before ``scale``)."""
         if self.preview is not None:
-            a, b = self.preview
-            obs = obs.at[a + 1 : b].set(obs[a])
+            a, b, keep = self.preview
+            obs = obs.at[a + keep : b].set(obs[a + keep - 1])
         return self.mlp(obs)
 
     def __call__(self, key, obs, state):
+        if self.mode == "gain":
+            from envs.core import TS
+
+            r = state.ref.value(state.k.astype(float) * TS)
+            return self.base(key, obs, state, dr=self.scale * r * self.correction(obs)[0])
         if self.mode == "reference":
             from epcjax.control.base import X100
 
@@ -72,21 +80,26 @@ def zero_output(mlp: MLPPolicy) -> MLPPolicy:
 
 
 def make(core, params, mlp: MLPPolicy, base: str = "SMC3", scale: float = 0.5, mode: str = "action",
-         causal: bool = False) -> ResidualPolicy:
+         causal: bool = False, preview_keep: int | None = None) -> ResidualPolicy:
     """The residual policy on ``core`` (an env with the ``"flow"``/``"sigma"`` action);
-    ``causal``: hide the future reference from the correction (`ResidualPolicy.preview`)."""
+    ``causal``: hide the future reference from the correction; ``preview_keep``: let it see
+    only the first that many preview samples (`ResidualPolicy.preview`)."""
     from .baselines import smc_policy
 
     if mode not in MODES:
         raise ValueError(f"residual mode must be one of {MODES}, got {mode!r}")
     if not (isinstance(scale, (int, float)) and 0.0 < float(scale) <= 2.0):
         raise ValueError(f"residual scale must be in (0, 2] (action units or X100), got {scale!r}")
-    names = core.obs_names()
-    preview = (names.index("ref_0"), names.index("ref_0") + core.n_preview) if causal else None
+    keep = 1 if causal else preview_keep
+    if keep is not None and not (isinstance(keep, int) and 1 <= keep <= core.n_preview):
+        raise ValueError(f"preview_keep must be an integer in [1, {core.n_preview}] (the env's n_preview), got {keep!r}")
+    a = core.obs_names().index("ref_0")
+    preview = None if keep is None or keep == core.n_preview else (a, a + core.n_preview, keep)
     return ResidualPolicy(smc_policy(core, params, name=base), mlp, float(scale), mode, preview)
 
 
 def wrap(core, params, mlp: MLPPolicy, meta: dict) -> ResidualPolicy:
     """The policy of a residual checkpoint (``meta`` from `training.policy.load`) on ``core``."""
     return make(core, params, mlp, base=meta["residual"], scale=float(meta["residual_scale"]),
-                mode=meta.get("residual_mode", "action"), causal=bool(meta.get("residual_causal", False)))
+                mode=meta.get("residual_mode", "action"), causal=bool(meta.get("residual_causal", False)),
+                preview_keep=meta.get("residual_preview_keep"))

@@ -28,12 +28,14 @@ def register(sub) -> None:
                    "from scratch (training.residual)")
     p.add_argument("--residual-scale", type=float, default=0.5,
                    help="APG --residual: largest correction, in action units (default 0.5)")
-    p.add_argument("--residual-mode", choices=("action", "reference"), default="action",
+    p.add_argument("--residual-mode", choices=("action", "reference", "gain"), default="action",
                    help="APG --residual: add the correction to the SMC's action or to the reference it tracks")
     p.add_argument("--w-residual", type=float, default=0.0,
                    help="APG --residual: cost weight of the squared correction per step (default 0)")
     p.add_argument("--residual-causal", action="store_true",
                    help="APG --residual: hide the future reference (preview) from the correction")
+    p.add_argument("--residual-preview-keep", type=int, default=None, metavar="K",
+                   help="APG --residual: the correction sees only the first K reference preview samples")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
     p.add_argument("--out", default="epcjax-out/train", help="output directory (default epcjax-out/train)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -73,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
                         lr=1e-3 if args.lr is None else args.lr, seed=args.seed, progress=not args.no_progress,
                         residual=args.residual, residual_scale=args.residual_scale,
                         residual_mode=args.residual_mode, w_residual=args.w_residual,
-                        residual_causal=args.residual_causal)  # fmt: skip
+                        residual_causal=args.residual_causal, residual_preview_keep=args.residual_preview_keep)  # fmt: skip
     from training.plots import learning_curve
 
     png = learning_curve(res["log"], out / "learning_curve.png", title=f"{args.algo.upper()} on {args.env}")

@@ -22,33 +22,41 @@ def env():
     return build("m2", **M2_KW)
 
 
-def _mlp(core, key=1, zero=True):
+def _mlp(core, key=1, zero=True, sign=1.0):
     from training import residual as R
     from training.policy import MLPPolicy
 
     m = MLPPolicy.init(jax.random.PRNGKey(key), core.obs_dim, core.action_dim, hidden=(8,), squash="tanh")
     if zero:
         return R.zero_output(m)
-    # a large correction of positive sign (more stroke / fill): it changes the SMC's actions at rest
-    return eqx.tree_at(lambda p: (p.weights[-1], p.biases[-1]), m, (m.weights[-1] * 100.0, m.biases[-1] + 3.0))
+    # a large correction of the given sign (+: more stroke / fill)
+    return eqx.tree_at(lambda p: (p.weights[-1], p.biases[-1]), m, (m.weights[-1] * 100.0, m.biases[-1] + 3.0 * sign))
 
 
-def _rollout(core, params, policy, n=20, seed=0):
+def _rollout(core, params, policy, n=20, seed=0, test="step"):
     from envs.gym_env import TEST_STEPS
 
-    # the step test 5 intervals before its first step (0 -> 100 % at 0.5 s), the plant at rest
-    params = params.replace(ref_mode="step", max_steps=TEST_STEPS["step"])
+    # "step": the step test 5 intervals before its first step (0 -> 100 % at 0.5 s), the plant at
+    # rest; "engagement": its start, the plant at rest at the reference (100 %)
+    params = params.replace(ref_mode=test, max_steps=TEST_STEPS[test])
     obs, st = core.reset(jax.random.PRNGKey(seed), params)
-    st = eqx.tree_at(lambda s: s.k, st, jnp.asarray(95, st.k.dtype))
+    if test == "step":
+        st = eqx.tree_at(lambda s: s.k, st, jnp.asarray(95, st.k.dtype))
     acts = []
     for k in range(n):
-        a = policy(None, obs, st)
+        a, obs, st = _step(core, policy, obs, st, jax.random.PRNGKey(100 + k), params)
         acts.append(np.asarray(a))
-        obs, st, *_ = core.transition(jax.random.PRNGKey(100 + k), st, a, params)
     return np.stack(acts)
 
 
-@pytest.mark.parametrize("mode", ["action", "reference"])
+@eqx.filter_jit
+def _step(core, policy, obs, st, key, params):
+    a = policy(None, obs, st)
+    obs, st, *_ = core.transition(key, st, a, params)
+    return a, obs, st
+
+
+@pytest.mark.parametrize("mode", ["action", "reference", "gain"])
 def test_zero_correction_is_the_smc(env, mode):
     from training import residual as R
     from training.baselines import smc_policy
@@ -60,7 +68,15 @@ def test_zero_correction_is_the_smc(env, mode):
     assert np.abs(a_smc).max() > 0.1  # the SMC acts on this episode
     np.testing.assert_array_equal(a_res, a_smc)
     # a nonzero correction changes the actions
-    assert np.abs(_rollout(core, params, R.make(core, params, _mlp(core, zero=False), mode=mode)) - a_smc).max() > 1e-3
+    big = R.make(core, params, _mlp(core, zero=False, sign=-1.0 if mode == "gain" else 1.0), mode=mode)
+    if mode == "gain":
+        # a zero reference stays zero: before the step (x_ref = 0) the actions are the SMC's ...
+        np.testing.assert_array_equal(_rollout(core, params, big)[:5], a_smc[:5])
+        # ... and at 100 % a reference scaled down by the correction exhausts the chamber
+        a_eng = _rollout(core, params, smc_policy(core, params, name="SMC3"), n=5, test="engagement")
+        assert np.abs(_rollout(core, params, big, n=5, test="engagement") - a_eng).max() > 1e-3
+    else:
+        assert np.abs(_rollout(core, params, big) - a_smc).max() > 1e-3
 
 
 def test_gradients_are_finite_at_ambient_chamber_pressure(env):
@@ -102,6 +118,14 @@ def test_causal_correction_ignores_the_future_reference(env):
     np.testing.assert_array_equal(np.asarray(res.correction(obs)), np.asarray(res.correction(changed)))
     seeing = R.make(core, params, res.mlp, mode="reference", causal=False)
     assert float(jnp.abs(seeing.correction(obs) - seeing.correction(changed)).max()) > 0
+    # preview_keep=2: the first two samples are seen, the later ones are not
+    two = R.make(core, params, res.mlp, mode="reference", preview_keep=2)
+    later = obs.at[i0 + 2 : i0 + core.n_preview].add(0.3)
+    np.testing.assert_array_equal(np.asarray(two.correction(obs)), np.asarray(two.correction(later)))
+    second = obs.at[i0 + 1].add(0.3)
+    assert float(jnp.abs(two.correction(obs) - two.correction(second)).max()) > 0
+    with pytest.raises(ValueError, match="preview_keep"):
+        R.make(core, params, res.mlp, preview_keep=core.n_preview + 1)
 
 
 def test_residual_bptt_run_and_checkpoint(env, tmp_path):
