@@ -66,7 +66,8 @@ def train_apg(model: str = "m2", out_dir=None, iterations: int = 200, batch: int
 
     ``residual``: a Table 5.1 SMC tuning (e.g. ``"SMC3"``): train a `training.residual`
     correction on top of that SMC (starting from an exact zero correction) instead of a policy
-    from scratch, added to its action or to its reference (``residual_mode``);
+    from scratch, on its action, on its reference or as a reference gain (``residual_mode``
+    "action", "reference", "gain");
     ``residual_scale`` bounds the correction (action units / X100) and ``w_residual`` adds
     w_residual * mlp(obs)^2 per step to the cost (a correction only where it pays);
     ``residual_causal`` hides the future reference from the correction, ``residual_preview_keep``

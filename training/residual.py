@@ -1,17 +1,19 @@
-"""A residual policy: the SMC baseline plus a learned correction, a = clip(a_SMC + c * mlp(obs)).
+"""A residual policy: the SMC baseline plus a learned correction of its action or its reference.
 
 Residual policy learning (Silver et al. 2018; Johannink et al. 2019): the learned part starts at
-zero (its last layer is zeroed), so training starts from the baseline's behaviour and can only
-improve the training objective from there, instead of rediscovering a stabilising controller
-from scratch as the plain PPO and BPTT policies must. Here the base is the thesis' SMC (5.16)-
-(5.19) with a Table 5.1 tuning (`training.baselines.SMCPolicy`, full-state feedback, as the SMC3
-baseline itself), the correction is an `training.policy.MLPPolicy` with a tanh output scaled by
-``scale`` (a fraction of sigma_max(p) / |sigma_min(p)|, the env's ``"flow"``/``"sigma"`` action)
-that reads the observation. It is trained by BPTT (`training.apg.train_apg` with
-``residual="SMC3"``) on the smooth M2 or M1 plant and evaluated on M0 like the others.
+zero (its last layer is zeroed), so training starts from the baseline's behaviour (and the best
+checkpoint is never worse than the baseline on the training evaluation) instead of rediscovering
+a stabilising controller from scratch as the plain PPO and BPTT policies must. Here the base is
+the thesis' SMC (5.16)-(5.19) with a Table 5.1 tuning (`training.baselines.SMCPolicy`,
+full-state feedback, as the SMC3 baseline itself); the correction is an
+`training.policy.MLPPolicy` with a tanh output, scaled by ``scale``, that reads the observation
+and acts in one of the `ResidualPolicy` modes. It is trained by BPTT (`training.apg.train_apg`
+with ``residual="SMC3"``) on the smooth M2 or M1 plant and evaluated on M0 like the others
+(measured: docs/rl.md, "Residual policies").
 
-A checkpoint stores the MLP (`training.policy.save`) with ``meta["residual"]`` (the SMC tuning)
-and ``meta["residual_scale"]``; `wrap` rebuilds the policy for any env core.
+A checkpoint stores the MLP (`training.policy.save`) with ``meta["residual"]`` (the SMC tuning),
+``residual_scale``, ``residual_mode``, ``residual_causal`` and ``residual_preview_keep``;
+`wrap` rebuilds the policy for any env core.
 """
 
 from __future__ import annotations
