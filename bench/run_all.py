@@ -163,7 +163,7 @@ def summary(runs: list[dict]) -> str:
             got = [e for e in envs if e["model"] == model and e["batch"] == 1024]
             if got:
                 best = max(got, key=lambda e: e["env_steps_per_s"])
-                default = next((e for e in got if not e["core"] or e["core"] in ({"action": "sigma"},)), None)
+                default = next((e for e in got if e["core"] in ({}, None, {"action": "sigma"})), None)
                 txt = f"{best['env_steps_per_s']:.3g} env steps/s ({best['core'] or 'default'})"
                 if default is not None and default is not best:
                     txt += f"; the registered default configuration: {default['env_steps_per_s']:.3g}"

@@ -66,17 +66,9 @@ def batched_runner(model_name: str, label: str, tol: float):
 def epcjax_batch(model_name: str, label: str, tol: float, batch: int, budget: float) -> dict:
     run = batched_runner(model_name, label, tol)
     lams = jnp.asarray(lambdas(batch))
-    t = time.perf_counter()
-    y, code, steps = jax.block_until_ready(run(lams))
-    first = time.perf_counter() - t
-    walls = []
-    for _ in range(3):
-        t = time.perf_counter()
-        jax.block_until_ready(run(lams))
-        walls.append(time.perf_counter() - t)
-        if sum(walls) > budget:
-            break
-    med = float(np.median(walls))
+    m = _wp.measure(lambda: jax.block_until_ready(run(lams)), repeats=3, budget_s=budget)
+    y, code, steps = m["out"]
+    first, med, walls = m["first_s"], m["median_s"], m["walls"]
     return dict(batch=batch, first_s=first, median_s=med, walls=walls, runs_per_s=batch / med,
                 failures=int(np.sum(np.asarray(code) != 0)), max_steps=int(np.max(steps)))  # fmt: skip
 
@@ -141,15 +133,9 @@ def env_like(model_name: str, batch: int, n_steps: int, substeps, check_lanes: i
     cases += [("adaptive", tol, epcjax.SolverConfig(solver="rodas5p", rtol=tol, atol=tol, max_steps=4096)) for tol in adaptive]
     for kind, n, cfg in cases:
         run, _ = plant_rollout(model_name, cfg, n_steps)
-        t = time.perf_counter()
-        ys, codes = jax.block_until_ready(run(duties))
-        first = time.perf_counter() - t
-        walls = []
-        for _ in range(3):
-            t = time.perf_counter()
-            jax.block_until_ready(run(duties))
-            walls.append(time.perf_counter() - t)
-        med = float(np.median(walls))
+        m = _wp.measure(lambda: jax.block_until_ready(run(duties)), repeats=3, budget_s=float("inf"))
+        ys, codes = m["out"]
+        first, med = m["first_s"], m["median_s"]
         d = (np.asarray(ys)[:check_lanes] - ref) / scale
         rows.append(dict(scheme=kind, substeps=n if kind == "fixed" else None, rtol=n if kind == "adaptive" else None, first_s=first, median_s=med, plant_steps_per_s=batch * n_steps / med,
                          max_scaled_error=float(np.nanmax(np.abs(d))), rms_scaled_error=float(np.sqrt(np.nanmean(d**2))),

@@ -300,7 +300,8 @@ def integrate(
         # sums z + sum_j a_ij k_j and sum_j (C_ij / h) k_j then fuse with the vector field into
         # one XLA kernel per stage. On the CPU the cost of a step is the number of kernels it
         # launches, not arithmetic: against a fori_loop over the stages (dynamic tableau rows,
-        # a K.at[i].set per stage) this took M0 from ~40 to ~18 us per step (bench/solve.py).
+        # a K.at[i].set per stage) this took M0 from ~40 to ~18-25 us per step (timed in a jitted
+        # loop; docs/performance.md, "Making it fast").
         Ks = [solve(f0 + (float(tab.d[0]) * h) * ft)]
         for i in range(1, s):
             ti = jnp.clip(t + float(tab.c[i]) * h, t, t_stop)

@@ -25,8 +25,9 @@ class SMCPolicy(eqx.Module):
     ctrl: eqx.Module
     smoothing: Smoothing = DEFAULT
 
-    def __call__(self, key, obs, state: EnvState, dr=0.0):
-        """The action; ``dr`` [m] offsets the reference the SMC tracks (`training.residual`)."""
+    def __call__(self, key, obs, state: EnvState, shift=None):
+        """The action; ``shift(x_ref) -> dx`` [m], if given, offsets the reference the SMC tracks
+        (`training.residual`)."""
         from epcjax.control.base import Measurement, flow_limits
         from epcjax.control.loop import true_estimate
         from epcjax.models import make_model
@@ -38,7 +39,8 @@ class SMCPolicy(eqx.Module):
         m = state.meas
         meas = Measurement(t=t, x_pst=m[0], p_ch=m[1], U_sup=m[3], p_sup=m[2])
         ref = state.ref(t)
-        ref = eqx.tree_at(lambda r: r.r, ref, ref.r + dr)
+        if shift is not None:
+            ref = eqx.tree_at(lambda r: r.r, ref, ref.r + shift(ref.r))
         cmd, _ = self.ctrl(jnp.zeros(()), truth, ref, meas, TS)
         lo, hi = flow_limits(make_model("m2"), m[1], m[2])
         # the denominator is selected before dividing: at p_ch = p_amb the exhaust limit lo is 0,

@@ -28,7 +28,7 @@ MODES = ("action", "reference", "gain")
 
 
 class ResidualPolicy(eqx.Module):
-    """The SMC baseline with a learned correction, in one of two places (``mode``):
+    """The SMC baseline with a learned correction, in one of three forms (``mode``):
 
     * ``"action"``: ``clip(base(key, obs, state) + scale * mlp(obs), -1, 1)``;
     * ``"reference"``: the SMC tracks ``x_ref + scale * X100 * mlp(obs)`` (a learned reference
@@ -40,7 +40,7 @@ class ResidualPolicy(eqx.Module):
         base: the baseline `training.baselines.SMCPolicy`.
         mlp: the learned correction (tanh output in [-1, 1]).
         scale: the correction's largest magnitude: action units [-] or a fraction of X100 (static).
-        mode: ``"action"`` or ``"reference"`` (static).
+        mode: one of `MODES` (static).
         preview: ``(start, stop, keep)``: the reference preview's slice of the observation and
             how many of its samples the correction sees, or ``None`` (all) (static). The
             samples after the first ``keep`` are replaced by the last one kept (``keep = 1``:
@@ -63,16 +63,14 @@ class ResidualPolicy(eqx.Module):
         return self.mlp(obs)
 
     def __call__(self, key, obs, state):
+        c = self.correction(obs)
         if self.mode == "gain":
-            from envs.core import TS
-
-            r = state.ref.value(state.k.astype(float) * TS)
-            return self.base(key, obs, state, dr=self.scale * r * self.correction(obs)[0])
+            return self.base(key, obs, state, shift=lambda r: self.scale * r * c[0])
         if self.mode == "reference":
             from epcjax.control.base import X100
 
-            return self.base(key, obs, state, dr=self.scale * X100 * self.correction(obs)[0])
-        return jnp.clip(self.base(key, obs, state) + self.scale * self.correction(obs), -1.0, 1.0)
+            return self.base(key, obs, state, shift=lambda r: self.scale * X100 * c[0])
+        return jnp.clip(self.base(key, obs, state) + self.scale * c, -1.0, 1.0)
 
 
 def zero_output(mlp: MLPPolicy) -> MLPPolicy:

@@ -137,7 +137,8 @@ def test_residual_bptt_run_and_checkpoint(env, tmp_path):
                   eval_episodes=4, progress=False, env_kwargs=dict(action="sigma", integrator="rk4"), residual="SMC3",
                   residual_mode="reference", residual_scale=0.3, w_residual=0.05)  # fmt: skip
     assert r["skipped_updates"] == 0  # no NaN gradient
-    assert r["best_return"] >= r["initial_return"]  # the best policy is kept (the start is the SMC)
+    # the updates moved the correction away from its exact zero start
+    assert float(jnp.abs(r["policy"].mlp.weights[-1]).max()) > 0
     mlp, meta = load(tmp_path / "checkpoint")
     assert meta["residual"] == "SMC3" and meta["residual_mode"] == "reference" and meta["residual_scale"] == 0.3
     core, params = env
