@@ -19,13 +19,14 @@ REF_TOL = 1e-11
 CONFIGS = {
     "epcjax rodas5p": ("rodas5p", "newton"),
     "epcjax rodas4": ("rodas4", "newton"),
+    "epcjax ros34pw2": ("ros34pw2", "newton"),
     "diffrax kvaerno5+newton": ("kvaerno5", "newton"),
     "diffrax kvaerno5+chord": ("kvaerno5", "chord"),
     "diffrax kvaerno3+newton": ("kvaerno3", "newton"),
     "diffrax tsit5": ("tsit5", "newton"),
 }
 EPCJAX_METHODS = {
-    "m0": ("epcjax rodas5p", "epcjax rodas4", "diffrax kvaerno5+newton", "diffrax kvaerno5+chord", "diffrax kvaerno3+newton"),
+    "m0": ("epcjax rodas5p", "epcjax rodas4", "epcjax ros34pw2", "diffrax kvaerno5+newton", "diffrax kvaerno5+chord", "diffrax kvaerno3+newton"),
     "m1": ("epcjax rodas5p", "epcjax rodas4", "diffrax kvaerno5+newton", "diffrax tsit5"),
     "m2": ("epcjax rodas5p", "diffrax tsit5", "diffrax kvaerno5+newton"),
 }

@@ -4,25 +4,29 @@ absolute time and relative to a plain solve, against CasADi's CVODES forward sen
     python bench/gradients.py [--model m0] [--rounds 5]
 
 Parameters `peers.SENS_PARAMS` (A_pst, V_d, m_pst, k_pst, mu_pst, alpha), `clutching`, 1401
-output points. epcjax at the tolerance matched to CVODES' accuracy at rtol 1e-6
-(`_wp.matched_tolerance`):
+output points. Two epcjax solvers, each at the tolerance matched to CVODES' state accuracy at
+rtol 1e-6 (`_wp.matched_tolerance`):
 
-* plain solve (default adjoint);
-* S(t) = d y(t) / d lambda on the whole grid: ``jax.jacfwd`` with ``adjoint="forward"``, and
-  the same as six ``jax.jvp`` in a ``lax.map`` (sequential instead of vmapped tangents);
-* a reverse-mode gradient of a scalar (the RMS of p_ch and x_pst over the grid, scaled):
-  ``jax.grad`` with the default checkpointed adjoint.
+* ``rodas5p`` (the default solver; its derivatives contain the derivative of its Jacobian);
+* ``ros34pw2``, the W-method, whose Jacobian is held constant for AD (`epcjax._rosenbrock`):
+  cheaper derivatives of the same accuracy, a slower plain solve (order 3).
+
+For each: the plain solve (default adjoint); S(t) = d y(t) / d lambda on the whole grid by
+``jax.jacfwd`` (``adjoint="forward"``); a reverse-mode gradient of a scalar (the RMS of p_ch and
+x_pst over the grid, scaled) by ``jax.grad`` (default checkpointed adjoint). Accuracy: S(t1)
+against CVODES at rtol 1e-10, and the gradient against central differences of Rodas5P solves
+at rtol 1e-10 (h = 1e-4 lambda) -- a gradient that is not finite or is off by more than 5 %
+does not count as met.
 
 CasADi (rtol 1e-6): plain solve, forward sensitivities of the final state (the issue's figure),
-and of the whole trajectory. Round-robin timings, medians. The agreement of epcjax's S(t1) with
-CVODES' (both at their working tolerance) and with a tight CVODES (rtol 1e-10) is reported.
-Writes bench/results/gradients.json and .md.
+and of the whole trajectory. Round-robin timings, medians. Writes bench/results/gradients.json
+and .md.
 """
 
 from __future__ import annotations
 
 import argparse
-import functools
+import time
 
 import equinox as eqx
 import jax
@@ -33,44 +37,49 @@ import _wp
 import epcjax
 import peers
 from _common import machine, write
-from epcjax.solve import _CPU_COMPILER_OPTIONS
+
+SOLVERS = ("rodas5p", "ros34pw2")
+SENS_WP_TOLS = (1e-5, 1e-6, 3e-7, 1e-7)
 
 
-def epcjax_fns(model_name: str, tol: float):
+def epcjax_fns(model_name: str, solver: str, tol: float | None):
+    """Jitted plain solve, S(t) (jacfwd) and reverse gradient of one solver at one tolerance
+    (``tol=None``: each takes the tolerance as a second argument)."""
     model = epcjax.make_model(model_name)
     setup = epcjax.get_scenario("clutching").setup(model_name)
     lam0 = jnp.asarray([peers.NOMINAL[k] for k in peers.SENS_PARAMS])
-    scale = jnp.asarray(model.state_scale)
+    scale = np.asarray(model.state_scale)
+    cols = np.asarray([model.state_names.index("p_ch"), model.state_names.index("x_pst")])
 
-    def traj(lam, adjoint):
+    def traj(lam, adjoint, solver=solver, tol=tol):
+        tol = 1e-10 if tol is None else tol
         p = epcjax.params.replace(model.params, **dict(zip(peers.SENS_PARAMS, lam)))
         m = eqx.tree_at(lambda mm: mm.params, model, p)
-        cfg = epcjax.SolverConfig(rtol=tol, atol=tol, adjoint=adjoint)
+        cfg = epcjax.SolverConfig(solver=solver, rtol=tol, atol=tol, adjoint=adjoint)
         return epcjax.solve(m, setup.inputs, setup.y0, setup.t1, n_save=peers.N_SAVE, config=cfg, throw=False).y
 
-    cols = [model.state_names.index("p_ch"), model.state_names.index("x_pst")]
+    def loss(lam, **kw):
+        y = traj(lam, "recursive", **kw)
+        return jnp.sqrt(jnp.mean((y[:, cols] / scale[cols]) ** 2))
 
-    def loss(lam):
-        y = traj(lam, "recursive")
-        return jnp.sqrt(jnp.mean((y[:, cols] / scale[jnp.asarray(cols)]) ** 2))
+    # XLA's default options, as epcjax.solve compiles its Rosenbrock fast path
+    if tol is None:
+        sens_tol = jax.jit(lambda lam, tol: jax.jacfwd(lambda l: traj(l, "forward", tol=tol))(lam))
+        return lam0, None, sens_tol, None, None
+    plain = jax.jit(lambda lam: traj(lam, "recursive"))
+    sens = jax.jit(jax.jacfwd(lambda lam: traj(lam, "forward")))
+    grad = jax.jit(jax.grad(loss))
+    tight_loss = jax.jit(lambda lam: loss(lam, solver="rodas5p", tol=1e-10))
+    return lam0, plain, sens, grad, tight_loss
 
-    def sens_map(lam):  # the same S(t), one jvp per parameter in sequence (lax.map) instead of vmapped
-        f = lambda l: traj(l, "forward")  # noqa: E731
-        tangents = jnp.eye(lam.shape[0], dtype=lam.dtype)
-        return jnp.moveaxis(jax.lax.map(lambda e: jax.jvp(f, (lam,), (e,))[1], tangents), 0, -1)
 
-    # outer jits with the compiler options epcjax.solve uses at the top level (half the compile)
-    jit = functools.partial(jax.jit, compiler_options=_CPU_COMPILER_OPTIONS if jax.default_backend() == "cpu" else None)
-    plain = jit(lambda lam: traj(lam, "recursive"))
-    sens = jit(jax.jacfwd(lambda lam: traj(lam, "forward")))
-    sens_seq = jit(lambda lam: sens_map(lam) * 1.0)
-    grad = jit(jax.grad(loss))
-    return lam0, {
-        "epcjax plain solve": lambda: plain(lam0).block_until_ready(),
-        "epcjax S(t), jacfwd, 6 params": lambda: sens(lam0).block_until_ready(),
-        "epcjax S(t), 6 jvps in lax.map": lambda: sens_seq(lam0).block_until_ready(),
-        "epcjax reverse gradient (jax.grad)": lambda: grad(lam0).block_until_ready(),
-    }, sens_seq
+def fd_gradient(loss, lam0, rel: float = 1e-4) -> np.ndarray:
+    out = []
+    for k in range(lam0.shape[0]):
+        e = np.zeros(lam0.shape[0])
+        e[k] = rel * float(lam0[k])
+        out.append((float(loss(lam0 + e)) - float(loss(lam0 - e))) / (2 * e[k]))
+    return np.asarray(out)
 
 
 def main(argv=None) -> dict:
@@ -80,16 +89,48 @@ def main(argv=None) -> dict:
     args = ap.parse_args(argv)
     model = args.model
     cv_err = _wp.cvodes_error(model, 1e-6)
-    tol, err = _wp.matched_tolerance(model, "epcjax rodas5p", cv_err)
-    lam0, fns, sens = epcjax_fns(model, tol)
-    first = {}
-    import time
-
-    for k, f in fns.items():
-        t = time.perf_counter()
-        f()
-        first[k] = time.perf_counter() - t
-        print(f"{k}: first call {first[k]:.1f} s", flush=True)
+    fns, first, tols, errs, sens_fns, grads = {}, {}, {}, {}, {}, {}
+    g_fd = None
+    for solver in SOLVERS:
+        tol, err = _wp.matched_tolerance(model, f"epcjax {solver}", cv_err)
+        tols[solver], errs[solver] = tol, err
+        lam0, plain, sens, grad, tight_loss = epcjax_fns(model, solver, tol)
+        sens_fns[solver] = sens
+        rows = {
+            f"epcjax {solver} plain solve": lambda f=plain: f(lam0).block_until_ready(),
+            f"epcjax {solver} S(t), jacfwd, 6 params": lambda f=sens: f(lam0).block_until_ready(),
+            f"epcjax {solver} reverse gradient (jax.grad)": lambda f=grad: f(lam0).block_until_ready(),
+        }
+        for k, f in rows.items():
+            t = time.perf_counter()
+            f()
+            first[k] = time.perf_counter() - t
+            print(f"{k} (rtol {tol:g}): first call {first[k]:.1f} s", flush=True)
+        fns.update(rows)
+        grads[solver] = np.asarray(grad(lam0))
+        if g_fd is None:
+            g_fd = fd_gradient(tight_loss, lam0)
+    # S(t) work-precision: the RMS error of S over the whole grid (normalised per state scale and
+    # parameter value) against a Rodas5P jacfwd at rtol 1e-10, versus wall time, per tolerance
+    norm = np.asarray(epcjax.make_model(model).state_scale)[None, :, None] / np.asarray(lam0)[None, None, :]
+    S_ref = None
+    sens_wp = {}
+    for solver in SOLVERS:
+        _, _, sens_tol, _, _ = epcjax_fns(model, solver, None)
+        if S_ref is None:
+            S_ref = np.asarray(sens_tol(lam0, 1e-10))
+        rows = []
+        for tol in SENS_WP_TOLS:
+            sens_tol(lam0, tol).block_until_ready()
+            w = []
+            for _ in range(2):
+                t = time.perf_counter()
+                S = np.asarray(sens_tol(lam0, tol))
+                w.append(time.perf_counter() - t)
+            err = float(np.sqrt(np.mean(((S - S_ref) / norm) ** 2)) / np.sqrt(np.mean((S_ref / norm) ** 2)))
+            rows.append({"tol": tol, "s": min(w), "rel_rms_error": err})
+            print(f"S(t) {solver} rtol {tol:g}: {min(w):.3f} s, error {err:.1e}", flush=True)
+        sens_wp[solver] = rows
     cv = peers.CasadiPeer(model, rtol=1e-6, atol=1e-6, sens=peers.SENS_PARAMS)
     S_final_fn = cv.sensitivity_function("final")
     S_traj_fn = cv.sensitivity_function("trajectory")
@@ -100,13 +141,14 @@ def main(argv=None) -> dict:
         "casadi cvodes forward sens, trajectory": lambda: S_traj_fn(lam_np),
     })  # fmt: skip
     res = _wp.interleaved(fns, rounds=args.rounds)
-    ep0 = res["epcjax plain solve"]["median_s"]
     cv0 = res["casadi cvodes plain solve"]["median_s"]
+    fastest_plain = min(res[f"epcjax {s} plain solve"]["median_s"] for s in SOLVERS)
     for k, r in res.items():
-        r["x_own_plain_solve"] = r["median_s"] / (ep0 if k.startswith("epcjax") else cv0)
+        own = next((res[f"epcjax {s} plain solve"]["median_s"] for s in SOLVERS if k.startswith(f"epcjax {s} ")), cv0)
+        r["x_own_plain_solve"] = r["median_s"] / own
+        r["x_fastest_epcjax_plain_solve"] = r["median_s"] / fastest_plain if k.startswith("epcjax") else None
         r["first_call_s"] = first.get(k)
-    # agreement of the sensitivities at t1
-    S_ep = np.asarray(sens(lam0))[-1] * 1.0  # (n, 6), SI
+    # accuracy: S(t1) against a tight CVODES, the gradient against central differences
     S_cv = np.asarray(S_final_fn(lam_np)) * peers.SCALE[model][:, None]
     S_tight = np.asarray(peers.CasadiPeer(model, rtol=1e-10, atol=1e-10, sens=peers.SENS_PARAMS)
                          .sensitivity_function("final")(lam_np)) * peers.SCALE[model][:, None]  # fmt: skip
@@ -115,29 +157,49 @@ def main(argv=None) -> dict:
     def rel(a, b):
         return float(np.max(np.abs((a - b) / sc)) / np.max(np.abs(b / sc)))
 
-    agreement = {"epcjax_vs_cvodes_1e-10": rel(S_ep, S_tight), "cvodes_1e-6_vs_cvodes_1e-10": rel(S_cv, S_tight)}
-    best = min(("epcjax S(t), jacfwd, 6 params", "epcjax S(t), 6 jvps in lax.map"), key=lambda k: res[k]["median_s"])
-    payload_best = best
-    ep_s = res[best]["median_s"]
+    agreement = {f"epcjax_{s}_vs_cvodes_1e-10": rel(np.asarray(sens_fns[s](lam0))[-1], S_tight) for s in SOLVERS}
+    agreement["cvodes_1e-6_vs_cvodes_1e-10"] = rel(S_cv, S_tight)
+    g_err = {s: float(np.max(np.abs((grads[s] - g_fd) * lam_np)) / np.max(np.abs(g_fd * lam_np)))
+             if np.all(np.isfinite(grads[s])) else float("nan") for s in SOLVERS}  # fmt: skip
+    grad_ok = {s: bool(np.isfinite(g_err[s]) and g_err[s] < 0.05) for s in SOLVERS}
+    s_best = min(SOLVERS, key=lambda s: res[f"epcjax {s} S(t), jacfwd, 6 params"]["median_s"])
+    g_best = min((s for s in SOLVERS if grad_ok[s]), key=lambda s: res[f"epcjax {s} reverse gradient (jax.grad)"]["median_s"],
+                 default=None)  # fmt: skip
+    s_row = res[f"epcjax {s_best} S(t), jacfwd, 6 params"]
+    g_row = res[f"epcjax {g_best} reverse gradient (jax.grad)"] if g_best else None
     targets = {
-        "S(t) faster than CVODES forward sensitivities (final state)": ep_s < res["casadi cvodes forward sens, final state"]["median_s"],
-        "S(t) <= 3x a plain solve": res[best]["x_own_plain_solve"] <= 3.0,
-        "reverse-mode gradient <= 4x a plain solve": res["epcjax reverse gradient (jax.grad)"]["x_own_plain_solve"] <= 4.0,
+        "S(t) faster than CVODES forward sensitivities (final state)": s_row["median_s"] < res["casadi cvodes forward sens, final state"]["median_s"],
+        "S(t) <= 3x a plain solve (same solver and tolerance)": s_row["x_own_plain_solve"] <= 3.0,
+        "reverse-mode gradient <= 4x a plain solve (same solver and tolerance)": bool(g_row and g_row["x_own_plain_solve"] <= 4.0),
     }  # fmt: skip
-    payload = {"machine": machine(), "model": model, "params": list(peers.SENS_PARAMS), "epcjax_tol": tol,
-               "epcjax_nominal_error": err, "cvodes_error_at_1e-6": cv_err, "rounds": args.rounds, "timings": res,
-               "sensitivity_agreement_at_t1": agreement, "targets": targets, "best_forward": payload_best}  # fmt: skip
+    payload = {"machine": machine(), "model": model, "params": list(peers.SENS_PARAMS), "epcjax_tol": tols,
+               "epcjax_nominal_error": errs, "cvodes_error_at_1e-6": cv_err, "rounds": args.rounds, "timings": res,
+               "sensitivity_agreement_at_t1": agreement, "gradient_vs_central_differences": g_err,
+               "gradient_fd": g_fd.tolist(), "gradients": {s: grads[s].tolist() for s in SOLVERS}, "sensitivity_work_precision": sens_wp,
+               "targets": targets, "best_forward": f"epcjax {s_best} S(t), jacfwd, 6 params",
+               "best_reverse": f"epcjax {g_best} reverse gradient (jax.grad)" if g_best else None}  # fmt: skip
     m = payload["machine"]
+    tol_txt = ", ".join(f"{s} rtol {tols[s]:g} (error {errs[s]:.1e})" for s in SOLVERS)
     lines = [f"Gradients, {model.upper()} `clutching`, {len(peers.SENS_PARAMS)} parameters ({', '.join(peers.SENS_PARAMS)}); "
-             f"epcjax Rodas5P at rtol {tol:g} (error {err:.1e}), CVODES at 1e-6 (error {cv_err:.1e}); round-robin, "
+             f"epcjax {tol_txt}; CVODES at 1e-6 (error {cv_err:.1e}); round-robin, "
              f"{args.rounds} rounds, medians; {m['cpu']}, {m['cores']} cores (shared), load {m['load_avg_1min']}, {m['date']}.",
-             "", "| run | median [s] | x own plain solve | first call [s] |", "|---|---|---|---|"]  # fmt: skip
+             "", "| run | median [s] | x own plain solve | x fastest epcjax plain solve | first call [s] |",
+             "|---|---|---|---|---|"]  # fmt: skip
     for k, r in res.items():
         fc = f"{r['first_call_s']:.1f}" if r["first_call_s"] is not None else "-"
-        lines.append(f"| {k} | {r['median_s']:.3f} | {r['x_own_plain_solve']:.2f} | {fc} |")
-    lines += ["", f"S(t1) agreement (max normalised difference / max): epcjax vs CVODES 1e-10 "
-              f"{agreement['epcjax_vs_cvodes_1e-10']:.1e}; CVODES 1e-6 vs 1e-10 {agreement['cvodes_1e-6_vs_cvodes_1e-10']:.1e}.",
-              ""] + [f"- {k}: {'met' if v else 'NOT met'}" for k, v in targets.items()] + [""]  # fmt: skip
+        xf = f"{r['x_fastest_epcjax_plain_solve']:.2f}" if r["x_fastest_epcjax_plain_solve"] is not None else "-"
+        lines.append(f"| {k} | {r['median_s']:.3f} | {r['x_own_plain_solve']:.2f} | {xf} | {fc} |")
+    lines += ["", "S(t1) agreement (max normalised difference / max) with CVODES at rtol 1e-10: "
+              + ", ".join(f"{k.replace('_vs_cvodes_1e-10', '').replace('_', ' ')} {v:.1e}" for k, v in agreement.items()) + ".",
+              "Reverse gradient against central differences (Rodas5P rtol 1e-10), max normalised error: "
+              + ", ".join(f"{s} {g_err[s]:.1e}" for s in SOLVERS) + ".", ""]  # fmt: skip
+    lines += [f"- {k}: {'met' if v else 'NOT met'}" for k, v in targets.items()] + [""]
+    lines += ["S(t) work-precision (RMS error of S over the grid, normalised, against Rodas5P jacfwd at rtol 1e-10; "
+              "best of 2 runs):", "", "| rtol | " + " | ".join(f"{s} time [s] | {s} error" for s in SOLVERS) + " |",
+              "|---|" + "---|---|" * len(SOLVERS)]  # fmt: skip
+    for i, tol in enumerate(SENS_WP_TOLS):
+        lines.append(f"| {tol:g} | " + " | ".join(f"{sens_wp[s][i]['s']:.3f} | {sens_wp[s][i]['rel_rms_error']:.1e}" for s in SOLVERS) + " |")
+    lines.append("")
     write("gradients", payload, "\n".join(lines) + "\n")
     return payload
 

@@ -108,21 +108,27 @@ def summary(runs: list[dict]) -> str:
     # gradients
     if gr:
         t = gr["timings"]
-        s_t = t[gr.get("best_forward", "epcjax S(t), jacfwd, 6 params")]
-        g_t = t["epcjax reverse gradient (jax.grad)"]
+        s_t = t[gr["best_forward"]]
+        g_t = t[gr["best_reverse"]] if gr.get("best_reverse") else None
         c_t = t["casadi cvodes forward sens, final state"]
-        L += ["## Gradients, M0 (`gradients.json`)", "", "| run | median [s] | x own plain solve |", "|---|---|---|"]
+        L += ["## Gradients, M0 (`gradients.json`)", "",
+              "| run | median [s] | x own plain solve | x fastest epcjax plain solve |", "|---|---|---|---|"]  # fmt: skip
         for k, r in t.items():
-            L.append(f"| {k} | {r['median_s']:.3f} | {r['x_own_plain_solve']:.2f} |")
+            xf = r.get("x_fastest_epcjax_plain_solve")
+            L.append(f"| {k} | {r['median_s']:.3f} | {r['x_own_plain_solve']:.2f} | {'-' if xf is None else f'{xf:.2f}'} |")
         a = gr["sensitivity_agreement_at_t1"]
-        L += ["", f"S(t1) agreement: epcjax vs CVODES 1e-10 {a['epcjax_vs_cvodes_1e-10']:.1e} (CVODES 1e-6 vs 1e-10 "
-              f"{a['cvodes_1e-6_vs_cvodes_1e-10']:.1e}).", ""]  # fmt: skip
+        L += ["", "S(t1) agreement with CVODES 1e-10: " + ", ".join(f"{k} {v:.1e}" for k, v in a.items())
+              + "; reverse gradient vs central differences: "
+              + ", ".join(f"{k} {v:.1e}" for k, v in gr["gradient_vs_central_differences"].items()) + ".", ""]  # fmt: skip
         targets.append(("S(t) of M0, 6 params, faster than CVODES forward sensitivities",
-                        f"epcjax S(t) ({gr.get('best_forward', 'jacfwd')}) {s_t['median_s']:.2f} s vs CVODES final-state sens {c_t['median_s']:.2f} s",
+                        f"{gr['best_forward']} {s_t['median_s']:.2f} s vs CVODES final-state sens {c_t['median_s']:.2f} s",
                         s_t["median_s"] < c_t["median_s"]))  # fmt: skip
-        targets.append(("S(t) <= 3x a plain solve", f"{s_t['x_own_plain_solve']:.2f}x", s_t["x_own_plain_solve"] <= 3))
-        targets.append(("reverse-mode gradient <= 4x a plain solve", f"{g_t['x_own_plain_solve']:.2f}x",
-                        g_t["x_own_plain_solve"] <= 4))  # fmt: skip
+        targets.append(("S(t) <= 3x a plain solve (same solver and tolerance)",
+                        f"{s_t['x_own_plain_solve']:.2f}x ({s_t['x_fastest_epcjax_plain_solve']:.2f}x the fastest plain solve)",
+                        s_t["x_own_plain_solve"] <= 3))  # fmt: skip
+        targets.append(("reverse-mode gradient <= 4x a plain solve (same solver and tolerance)",
+                        f"{g_t['x_own_plain_solve']:.2f}x ({g_t['x_fastest_epcjax_plain_solve']:.2f}x the fastest plain solve)"
+                        if g_t else "no finite, accurate gradient", bool(g_t and g_t["x_own_plain_solve"] <= 4)))  # fmt: skip
     # throughput
     if tp:
         L += ["## Batch throughput (`throughput.json`)", "",
@@ -164,10 +170,12 @@ def summary(runs: list[dict]) -> str:
             if got:
                 best = max(got, key=lambda e: e["env_steps_per_s"])
                 default = next((e for e in got if e["core"] in ({}, None, {"action": "sigma"})), None)
-                txt = f"{best['env_steps_per_s']:.3g} env steps/s ({best['core'] or 'default'})"
-                if default is not None and default is not best:
-                    txt += f"; the registered default configuration: {default['env_steps_per_s']:.3g}"
-                targets.append((name, txt, best["env_steps_per_s"] >= need))  # fmt: skip
+                # met or not on the registered default configuration (what gymnasium.make gives)
+                judged = default if default is not None else best
+                txt = f"{judged['env_steps_per_s']:.3g} env steps/s ({judged['core'] or 'default'}, the registered default)"
+                if judged is not best:
+                    txt += f"; best configuration {best['env_steps_per_s']:.3g} ({best['core']})"
+                targets.append((name, txt, judged["env_steps_per_s"] >= need))  # fmt: skip
             else:
                 e = tp.get("env_like", {}).get(model)
                 ok = [r for r in (e or {}).get("rows", []) if r["failures"] == 0 and r["max_scaled_error"] < 1e-3]
@@ -206,10 +214,10 @@ def summary(runs: list[dict]) -> str:
                          "lifted, to show why (divergence on the valve contacts; docs/performance.md).")
     if gr:
         t = gr["timings"]
-        jf, lm = t["epcjax S(t), jacfwd, 6 params"]["median_s"], t["epcjax S(t), 6 jvps in lax.map"]["median_s"]
-        notes.append(f"Gradients measured at {gr['machine']['date']} (load {gr['machine']['load_avg_1min']:.1f}); "
-                     f"jax.jacfwd (vmapped tangents) {jf:.2f} s against six jvps in a lax.map {lm:.2f} s. Why S(t) "
-                     "and the gradient stay far above 3x / 4x a solve: docs/performance.md.")
+        notes.append(f"Gradients measured at {gr['machine']['date']} on {gr['machine']['cpu']} (load "
+                     f"{gr['machine']['load_avg_1min']:.1f}), not with the rest of this summary: compare its ratios, "
+                     "not its absolute times, with the other sections. The W-method ros34pw2 holds its Jacobian "
+                     "for AD; why the reverse gradient stays far above 4x a solve: docs/performance.md.")
     if tp:
         notes.append("The CVODES loop rates are measured once per model in the throughput run and are as noisy as the "
                      "machine: compare them with the single-run CVODES medians of the head-to-head above.")

@@ -277,9 +277,13 @@ class ClutchCore(eqx.Module):
         n_preview: reference samples in the observation (current one included) [-].
         preview_stride: spacing of the preview samples in control intervals [-].
         currents: append the four valve currents to the observation (M0; zeros otherwise).
-        integrator: ``"adaptive"`` (`plant_step`, the default) or ``"rk4"`` (M2 only: fixed
-            step classical RK4 with ``rk4_substeps`` per interval; its error against the
-            adaptive solve is in docs/rl.md).
+        integrator: ``"auto"`` (the default: ``"rk4"`` on M2, ``"adaptive"`` on M1/M0),
+            ``"adaptive"`` (`plant_step`: Tsit5 at 1e-8 on M2, Rodas5P on M1/M0) or ``"rk4"`` (M2
+            only: fixed-step classical RK4 with ``rk4_substeps`` per interval and the input held
+            at its value at the interval's start; against the adaptive solve on 64 x 300 random
+            actions: max |x_pst error| 7e-8 m (6.9e-6 of X100 = 10 mm), |p_ch error| 0.9 Pa, return
+            1.3e-5 of 266, at 35x the env steps/s; docs/rl.md). The resolved value is
+            `ClutchCore.integrator_kind`.
         rk4_substeps: RK4 steps per 5 ms interval [-].
         n_sub: plant samples per interval in ``info["x_fine"]`` (t_k + i Ts/n_sub, i < n_sub;
             the evaluation uses 5, i.e. the 1 ms grid of the controller benchmark) [-].
@@ -291,7 +295,7 @@ class ClutchCore(eqx.Module):
     n_preview: int = eqx.field(static=True, default=5)
     preview_stride: int = eqx.field(static=True, default=4)
     currents: bool = eqx.field(static=True, default=False)
-    integrator: str = eqx.field(static=True, default="adaptive")
+    integrator: str = eqx.field(static=True, default="auto")
     rk4_substeps: int = eqx.field(static=True, default=5)
     n_sub: int = eqx.field(static=True, default=1)
 
@@ -303,14 +307,25 @@ class ClutchCore(eqx.Module):
                              f"allowed: {ACTIONS[self.model]}")  # fmt: skip
         if self.n_preview < 1 or self.preview_stride < 1:
             raise ValueError(f"n_preview and preview_stride must be >= 1, got {self.n_preview}, {self.preview_stride}")
-        if self.integrator not in ("adaptive", "rk4"):
-            raise ValueError(f"integrator must be 'adaptive' or 'rk4', got {self.integrator!r}")
+        if self.integrator not in ("auto", "adaptive", "rk4"):
+            raise ValueError(f"integrator must be 'auto', 'adaptive' or 'rk4', got {self.integrator!r}")
         if self.integrator == "rk4" and self.model != "m2":
             raise ValueError(f"integrator='rk4' is for the non-stiff M2 only (M0/M1 are stiff), got model {self.model!r}")
         if self.n_sub < 1:
             raise ValueError(f"n_sub must be >= 1, got {self.n_sub}")
         if self.rk4_substeps < 1:
             raise ValueError(f"rk4_substeps must be >= 1, got {self.rk4_substeps}")
+        if self.integrator_kind == "rk4" and self.rk4_substeps % self.n_sub != 0:
+            raise ValueError(f"with integrator='rk4' (the M2 default), rk4_substeps ({self.rk4_substeps}) must be a "
+                             f"multiple of n_sub ({self.n_sub}): the fine samples are RK4 step ends; change "
+                             f"rk4_substeps or pass integrator='adaptive'")  # fmt: skip
+
+    @property
+    def integrator_kind(self) -> str:
+        """``"rk4"`` or ``"adaptive"``: what ``integrator`` resolves to for this model."""
+        if self.integrator == "auto":
+            return "rk4" if self.model == "m2" else "adaptive"
+        return self.integrator
 
     # --- spaces ---------------------------------------------------------------------------
 
@@ -494,9 +509,14 @@ class ClutchCore(eqx.Module):
     # --- step -----------------------------------------------------------------------------
 
     def _advance(self, metered: Metered, inputs, y, t0, params: EnvParams):
-        if self.integrator == "rk4":
-            y1, code, n = rk4_interval(metered, inputs, y, t0, TS, self.rk4_substeps)
-            return y1, code, n, jnp.broadcast_to(y, (self.n_sub,) + y.shape)
+        if self.integrator_kind == "rk4":
+            y1, code, n, ys = rk4_interval(metered, inputs, y, t0, TS, self.rk4_substeps, save=self.n_sub > 1)
+            if self.n_sub == 1:
+                return y1, code, n, y[None]
+            # fine samples at t0 + i Ts / n_sub: the state after i (rk4_substeps / n_sub) steps
+            every = self.rk4_substeps // self.n_sub
+            fine = jnp.concatenate([y[None], ys[: self.rk4_substeps - 1]])[::every]
+            return y1, code, n, fine
         y1, fine = plant_step(metered, inputs, y, t0, jnp.asarray(TS), self.n_sub, params.config)
         return y1, fine["result_code"], fine["num_steps"], fine["y"]
 
@@ -615,9 +635,10 @@ def signed_to_duty(a, A_s, A_b) -> Float[Array, "4"]:
     return jnp.where(a >= 0, jnp.concatenate([pair, z]), jnp.concatenate([z, pair]))
 
 
-def rk4_interval(metered: Metered, inputs, y, t0, Ts, n: int):
+def rk4_interval(metered: Metered, inputs, y, t0, Ts, n: int, save: bool = True):
     """Classical RK4 with ``n`` equal steps over [t0, t0 + Ts] under a held input (M2 only:
-    its eigenvalues are ~300 rad/s, h lambda = 0.3 at n = 5). Returns (y1, result_code, n)."""
+    its eigenvalues are ~300 rad/s, h lambda = 0.3 at n = 5). Returns (y1, result_code, n, ys),
+    ys (n, n_y) the states after each step (``save``; else None)."""
     h = Ts / n
     u = inputs(t0, y, metered)
 
@@ -629,10 +650,11 @@ def rk4_interval(metered: Metered, inputs, y, t0, Ts, n: int):
         k2 = f(yy + 0.5 * h * k1)
         k3 = f(yy + 0.5 * h * k2)
         k4 = f(yy + h * k3)
-        return yy + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4), None
+        y_next = yy + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        return y_next, (y_next if save else None)
 
-    y1, _ = jax.lax.scan(body, y, None, length=n)
-    return y1, jnp.asarray(0, jnp.int32), jnp.asarray(n, jnp.int32)
+    y1, ys = jax.lax.scan(body, y, None, length=n)
+    return y1, jnp.asarray(0, jnp.int32), jnp.asarray(n, jnp.int32), ys
 
 
 def make_core(env_id_or_model: str, **kw) -> ClutchCore:

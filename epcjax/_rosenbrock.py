@@ -30,6 +30,11 @@ rejection (Hairer's rule; removes the reject/accept ping-pong at the valve impac
 exactly on the input's switching instants, and every stage of a step sees the input of that
 step (`epcjax._hotpath.hold`). The outputs on ``ts`` come from the dense output.
 
+A second family for derivatives: the W-method ROS34PW2 (order 3, `_ros34pw2`), whose order
+holds for any matrix in W; its Jacobian is therefore held constant for AD (`Tableau.w_method`),
+which makes S(t) and gradients exact for the discretisation without second derivatives of f
+(docs/performance.md, "Derivatives: a W-method").
+
 The loop is an `equinox.internal.while_loop`: ``kind="lax"`` for forward-mode AD (jvp/jacfwd,
 the "forward" adjoint) and ``kind="checkpointed"`` for reverse mode (the "recursive" adjoint,
 like diffrax's `RecursiveCheckpointAdjoint`); both vmap.
@@ -69,6 +74,14 @@ class Tableau(NamedTuple):
     d: np.ndarray  # (s,) df/dt coefficients
     H: np.ndarray  # (m, s) dense output: y(th) = (1-th) z + th (z_new + (1-th)(D0 + th (D1 + th D2)))
     error_order: float  # order of the embedded solution
+    # Solution and error weights on the transformed stages, z_new = z + M @ K, err = E @ K; None:
+    # the Rodas convention (stiffly accurate with the embedded solution as the last stage's
+    # argument: z_new = z + A[-1] @ K + k_s, err = k_s).
+    M: np.ndarray | None = None
+    E: np.ndarray | None = None
+    # A W-method keeps its order with any matrix in place of df/dz; its Jacobian is then held
+    # constant for AD (`integrate`), which is exact for the discretisation and cheap.
+    w_method: bool = False
 
 
 def _rodas5p() -> Tableau:
@@ -129,7 +142,44 @@ def _rodas4() -> Tableau:
     return Tableau("rodas4", A.astype(float), C, 0.25, c.astype(float), d.astype(float), H, 3.0)
 
 
-TABLEAUS = {"rodas5p": _rodas5p(), "rodas4": _rodas4()}
+def _from_gamma_form(name, alpha, Gamma, b, b_hat, b_interp, error_order, w_method) -> Tableau:
+    """A method given in the original (alpha, Gamma, b, b_hat) form (Hairer-Wanner IV.7 (7.4))
+    in the transformed form used here (HW IV (7.25)): with u_i = sum_j Gamma_ij k_j,
+    A = alpha Gamma^-1, C = diag(1/gamma) - Gamma^-1, M = b Gamma^-1, E = (b - b_hat) Gamma^-1,
+    c = row sums of alpha, d = row sums of Gamma. ``b_interp`` (s, 3): a cubic interpolant
+    y(th) = z + sum_i (sum_k b_interp[i, k] th^(k+1)) k_i, rewritten into the rows H of the
+    dense-output form of `Tableau` (D0 = -(P1 + P2), D1 = -P2, D2 = 0 for y = z + th P0 +
+    th^2 P1 + th^3 P2)."""
+    alpha, Gamma = np.asarray(alpha, float), np.asarray(Gamma, float)
+    Gi = np.linalg.inv(Gamma)
+    gamma = float(Gamma[0, 0])
+    P = np.asarray(b_interp, float).T @ Gi  # (3, s): P_k as weights on the transformed stages
+    H = np.stack([-(P[1] + P[2]), -P[2], np.zeros_like(P[2])])
+    return Tableau(name, alpha @ Gi, np.diag(1.0 / np.diag(Gamma)) - Gi, gamma, alpha.sum(axis=1), Gamma.sum(axis=1),
+                   H, error_order, np.asarray(b, float) @ Gi, (np.asarray(b, float) - np.asarray(b_hat, float)) @ Gi,
+                   w_method)  # fmt: skip
+
+
+def _ros34pw2() -> Tableau:
+    """ROS34PW2, J. Rang and L. Angermann (2005, BIT 45): a Rosenbrock-W method of order 3
+    (embedded 2), 4 stages, stiffly accurate and L-stable; cubic dense output as registered for
+    it in PETSc's TSROSW ("ra34pw2")."""
+    g = 4.3586652150845900e-01
+    alpha = [[0, 0, 0, 0], [8.7173304301691801e-01, 0, 0, 0],
+             [8.4457060015369423e-01, -1.1299064236484185e-01, 0, 0], [0, 0, 1, 0]]  # fmt: skip
+    Gamma = [[g, 0, 0, 0], [-8.7173304301691801e-01, g, 0, 0],
+             [-9.0338057013044082e-01, 5.4180672388095326e-02, g, 0],
+             [2.4212380706095346e-01, -1.2232505839045147e+00, 5.4526025533510214e-01, g]]  # fmt: skip
+    b = [2.4212380706095346e-01, -1.2232505839045147e+00, 1.5452602553351020e+00, g]
+    b_hat = [3.7810903145819369e-01, -9.6042292212423178e-02, 0.5, 2.1793326075422950e-01]
+    b_interp = [[1.0564298455794094, -1.3864882699759573, 0.5721822314575016],
+                [2.296429974281067, -8.262611700275677, 4.742931142090097],
+                [-1.307599564525376, 7.250979895056055, -4.398120075195578],
+                [-1.045260255335102, 2.398120075195581, -0.9169932983520199]]  # fmt: skip
+    return _from_gamma_form("ros34pw2", alpha, Gamma, b, b_hat, b_interp, 2.0, True)
+
+
+TABLEAUS = {"rodas5p": _rodas5p(), "rodas4": _rodas4(), "ros34pw2": _ros34pw2()}
 
 
 class Result(NamedTuple):
@@ -283,6 +333,17 @@ def integrate(
             tt = jnp.minimum(t + jnp.sqrt(jnp.finfo(dtype).eps) * jnp.maximum(jnp.abs(t), h), t_stop)
             dtt = tt - t
             ft = jnp.where(dtt > 0, (f(tt, z) - f0) / jnp.where(dtt > 0, dtt, 1.0), 0.0)
+        if tab.w_method:
+            # A W-method is of its order for any matrix in W (HW IV.7, "W-methods"): holding J
+            # and df/dt constant for AD makes the tangent (cotangent) of a step the same W-method
+            # applied to the sensitivity equation dS/dt = J S + df/dlambda, with J at the step's
+            # start in W; the derivatives are then as accurate as the states and skip the
+            # second derivatives of f (the derivative of the FD Jacobian). f0, the first stage's
+            # right-hand side, is evaluated once more on its own, so that no tangent of the
+            # batched FD evaluation is used and XLA drops them all.
+            J = jax.lax.stop_gradient(J)
+            ft = jax.lax.stop_gradient(ft)
+            f0 = f(t, z)
         W = eye / (h * tab.gamma) - J
         linsolve = _EXPERIMENT["linsolve"]
         if linsolve == "inv" or (linsolve == "auto" and n <= INV_MAX_N):
@@ -309,8 +370,12 @@ def integrate(
             if not autonomous and tab.d[i] != 0.0:
                 r = r + (float(tab.d[i]) * h) * ft
             Ks.append(solve(r))
-        err = Ks[s - 1]
-        z_new = z + _combine(tab.A[s - 1], Ks, z) + err
+        if tab.M is None:
+            err = Ks[s - 1]
+            z_new = z + _combine(tab.A[s - 1], Ks, z) + err
+        else:
+            err = _combine(tab.E, Ks, z)
+            z_new = z + _combine(tab.M, Ks, z)
         D = [_combine(H[m], Ks, z) for m in range(3)]  # dense-output polynomial coefficients
         # the step-size control is not differentiated (as in diffrax): derivatives are those of
         # the discretisation with its step sizes held fixed

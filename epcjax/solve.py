@@ -55,7 +55,10 @@ class SolverConfig(eqx.Module):
     Attributes:
         solver: one of `SOLVERS` (static): the implicit Kvaerno methods, the explicit Tsit5/Dopri
             (non-stiff M2), or the Rosenbrock methods ``"rodas5p"``/``"rodas4"`` (stiff M0/M1: one
-            Jacobian per step, `epcjax._rosenbrock`; ``root_finder`` does not apply to them).
+            Jacobian per step, `epcjax._rosenbrock`; ``root_finder`` does not apply to them) and
+            the W-method ``"ros34pw2"`` (order 3; its Jacobian is held constant for AD, exact for a
+            W-method: S(t) and gradients of M0 about 3-4x cheaper at equal accuracy than through
+            Rodas5P, a 1.7x slower plain solve; docs/performance.md).
         root_finder: ``"newton"`` (optimistix.Newton, re-linearised every iteration),
             ``"chord"`` (one Jacobian per step) or ``"verychord"`` (diffrax's default) (static).
         rtol, atol: step-control tolerances; ``atol`` in units of the model's state scale.

@@ -109,15 +109,19 @@ def _linear_exact(lam, t):
     return np.stack([a, b], -1)
 
 
-def test_derivatives_forward_and_reverse():
+@pytest.mark.parametrize("solver", ["rodas5p", "ros34pw2"])
+def test_derivatives_forward_and_reverse(solver):
     """jacfwd (forward adjoint) and jax.grad (the default checkpointed adjoint) through the
-    Rosenbrock solve against the exact sensitivities of a stiff linear plant (k1 = 2000/s)."""
+    Rosenbrock solve against the exact sensitivities of a stiff linear plant (k1 = 2000/s).
+    The plant's Jacobian depends on lambda: with the W-method ros34pw2 that Jacobian is held
+    constant for AD, so this also checks that its derivatives keep their accuracy without
+    dJ/dlambda (Rodas5P with J held constant misses it by about 100x; docs/performance.md)."""
     lam0 = jnp.asarray([2000.0, 30.0])
     u = epcjax.DutySchedule.constant([1.0, 0, 0, 0])
     ts = jnp.linspace(0.0, 0.2, 21)
 
     def traj(lam, adjoint):
-        cfg = epcjax.SolverConfig(solver="rodas5p", rtol=1e-9, atol=1e-9, adjoint=adjoint)
+        cfg = epcjax.SolverConfig(solver=solver, rtol=1e-9, atol=1e-9, adjoint=adjoint)
         return epcjax.solve(_Linear(lam=lam), u, jnp.zeros(2), 0.2, ts=ts, config=cfg, throw=False).y
 
     S, y = _jit(jax.jacfwd(lambda lam: (traj(lam, "forward"),) * 2, has_aux=True))(lam0)
@@ -130,6 +134,34 @@ def test_derivatives_forward_and_reverse():
     assert np.allclose(S, S_exact, rtol=1e-5, atol=1e-9 * np.abs(S_exact).max())
     g = np.asarray(_jit(jax.grad(lambda lam: jnp.sum(traj(lam, "recursive")[:, 1])))(lam0))
     assert np.allclose(g, S[:, 1, :].sum(axis=0), rtol=1e-6)
+
+
+def _vdp_rhs(t_start, t_stop):
+    return lambda t, z: jnp.stack([z[1], 2.0 * (1.0 - z[0] ** 2) * z[1] - z[0] + jnp.sin(t)])
+
+
+def test_ros34pw2_order_and_dense_output():
+    """ROS34PW2 (the W-method, tableau converted from its (alpha, Gamma) form): third order in
+    fixed steps on a forced van der Pol oscillator, and its cubic dense output as accurate
+    between the steps as the steps themselves (adaptive, against an rtol 1e-12 Rodas5P run)."""
+    from epcjax import _rosenbrock as R
+
+    z0, ts = jnp.asarray([2.0, 0.0]), jnp.linspace(0.0, 1.0, 41)
+    kw = dict(pcoeff=0.0, icoeff=1.0, max_steps=200_000)
+    ref = R.integrate(_vdp_rhs, z0, 0.0, 1.0, ts, None, rtol=1e-12, atol=1e-12, dt0=1e-5, **kw)
+    errs = []
+    for n in (10, 20, 40, 80):
+        r = R.integrate(_vdp_rhs, z0, 0.0, 1.0, ts[-1:], None, rtol=1.0, atol=1.0, dt0=1.0, fixed_steps=n,
+                        tableau=R.TABLEAUS["ros34pw2"], **kw)  # fmt: skip
+        errs.append(float(jnp.max(jnp.abs(r.z_final - ref.z_final))))
+    order = np.log2(np.asarray(errs[:-1]) / np.asarray(errs[1:]))
+    assert np.all((order > 2.7) & (order < 3.3)), order
+    for tol in (1e-5, 1e-8):
+        r = R.integrate(_vdp_rhs, z0, 0.0, 1.0, ts, None, rtol=tol, atol=tol, dt0=1e-5, tableau=R.TABLEAUS["ros34pw2"], **kw)
+        assert int(r.result) == R.SUCCESS
+        err_grid = float(jnp.max(jnp.abs(r.ys - ref.ys)))
+        assert err_grid < 3.0 * float(jnp.max(jnp.abs(r.z_final - ref.z_final))) + 10 * tol
+        assert err_grid < 100 * tol
 
 
 def test_fixed_steps_match_adaptive_on_a_control_interval():

@@ -14,7 +14,7 @@ METHODS = ("forward", "reverse", "equation", "fd")
 
 
 def add_solver_args(p: argparse.ArgumentParser, rtol: float = 1e-6, solver: str = "rodas5p") -> None:
-    p.add_argument("--solver", default=solver, help=f"solver: rodas5p/rodas4 (Rosenbrock), kvaerno3/4/5, tsit5, dopri5, ... (default {solver}, the plant default)")
+    p.add_argument("--solver", default=solver, help=f"solver: rodas5p/rodas4 (Rosenbrock), ros34pw2 (W-method: cheaper derivatives, docs/performance.md), kvaerno3/4/5, tsit5, dopri5, ... (default {solver}, the plant default)")
     p.add_argument("--rtol", type=float, default=rtol, help=f"relative tolerance (default {rtol:g})")
     p.add_argument("--atol", type=float, default=None,
                    help="absolute tolerance in units of each state's scale (default: = rtol)")  # fmt: skip

@@ -34,7 +34,7 @@ def register(sub) -> None:
     p.add_argument("--atol", type=float, default=1e-6,
                    help="absolute tolerance in units of each state's scale (default 1e-6)")  # fmt: skip
     p.add_argument("--solver", default="rodas5p",
-                   help="rodas5p/rodas4 (Rosenbrock, epcjax._rosenbrock), kvaerno3/4/5 (diffrax implicit), "
+                   help="rodas5p/rodas4 (Rosenbrock, epcjax._rosenbrock), ros34pw2 (W-method, for derivatives), kvaerno3/4/5 (diffrax implicit), "
                         "tsit5/dopri5/dopri8 (explicit, non-stiff M2 only) (default rodas5p)")  # fmt: skip
     p.add_argument("--t1", type=float, default=None, help="end time [s] (default: the scenario's horizon)")
     p.add_argument("--dt-save", type=float, default=1e-4, help="output spacing [s] (default 1e-4)")

@@ -43,4 +43,9 @@ def orifice_flow(A_eff, p_up, rho_up, p_down, kappa, sm: Smoothing):
     gives (2.67), p_sup Psi / sqrt(R T_sup); for the exhaust valves rho = m_ch / V gives (2.68),
     sqrt(p_ch m_ch / V) Psi. A_eff = alpha A(x) [m^2].
     """
-    return A_eff * jnp.sqrt(p_up * rho_up) * psi(p_down / p_up, kappa, sm)
+    # _safe_sqrt: the same for physical (positive) p_up rho_up; a solver's trial stage with a
+    # negative pressure or mass gets no flow instead of NaN, whose derivative would turn a
+    # rejected step's zero cotangent into NaN in reverse mode (0 * NaN).
+    # The ratio's denominator is kept >= 1 Pa for the same reason (p_down / p_up overflows as
+    # p_up -> 0): any physical downstream pressure exceeds 1 Pa, so Psi = 0 there either way.
+    return A_eff * _safe_sqrt(p_up * rho_up) * psi(p_down / jnp.maximum(p_up, 1.0), kappa, sm)
