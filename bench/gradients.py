@@ -42,35 +42,30 @@ SOLVERS = ("rodas5p", "ros34pw2")
 SENS_WP_TOLS = (1e-5, 1e-6, 3e-7, 1e-7)
 
 
-def epcjax_fns(model_name: str, solver: str, tol: float | None):
-    """Jitted plain solve, S(t) (jacfwd) and reverse gradient of one solver at one tolerance
-    (``tol=None``: each takes the tolerance as a second argument)."""
+def epcjax_fns(model_name: str, solver: str):
+    """Jitted plain solve, S(t) (jacfwd) and reverse gradient of one solver, each called as
+    ``fn(lam, tol)`` (tolerances are leaves: one compilation serves every tolerance)."""
     model = epcjax.make_model(model_name)
     setup = epcjax.get_scenario("clutching").setup(model_name)
     lam0 = jnp.asarray([peers.NOMINAL[k] for k in peers.SENS_PARAMS])
     scale = np.asarray(model.state_scale)
     cols = np.asarray([model.state_names.index("p_ch"), model.state_names.index("x_pst")])
 
-    def traj(lam, adjoint, solver=solver, tol=tol):
-        tol = 1e-10 if tol is None else tol
+    def traj(lam, tol, adjoint):
         p = epcjax.params.replace(model.params, **dict(zip(peers.SENS_PARAMS, lam)))
         m = eqx.tree_at(lambda mm: mm.params, model, p)
         cfg = epcjax.SolverConfig(solver=solver, rtol=tol, atol=tol, adjoint=adjoint)
         return epcjax.solve(m, setup.inputs, setup.y0, setup.t1, n_save=peers.N_SAVE, config=cfg, throw=False).y
 
-    def loss(lam, **kw):
-        y = traj(lam, "recursive", **kw)
+    def loss(lam, tol):
+        y = traj(lam, tol, "recursive")
         return jnp.sqrt(jnp.mean((y[:, cols] / scale[cols]) ** 2))
 
     # XLA's default options, as epcjax.solve compiles its Rosenbrock fast path
-    if tol is None:
-        sens_tol = jax.jit(lambda lam, tol: jax.jacfwd(lambda l: traj(l, "forward", tol=tol))(lam))
-        return lam0, None, sens_tol, None, None
-    plain = jax.jit(lambda lam: traj(lam, "recursive"))
-    sens = jax.jit(jax.jacfwd(lambda lam: traj(lam, "forward")))
+    plain = jax.jit(lambda lam, tol: traj(lam, tol, "recursive"))
+    sens = jax.jit(jax.jacfwd(lambda lam, tol: traj(lam, tol, "forward")))
     grad = jax.jit(jax.grad(loss))
-    tight_loss = jax.jit(lambda lam: loss(lam, solver="rodas5p", tol=1e-10))
-    return lam0, plain, sens, grad, tight_loss
+    return lam0, plain, sens, grad, jax.jit(loss)
 
 
 def fd_gradient(loss, lam0, rel: float = 1e-4) -> np.ndarray:
@@ -89,36 +84,37 @@ def main(argv=None) -> dict:
     args = ap.parse_args(argv)
     model = args.model
     cv_err = _wp.cvodes_error(model, 1e-6)
-    fns, first, tols, errs, sens_fns, grads = {}, {}, {}, {}, {}, {}
+    fns, first, tols, errs, compiled, S_t1, grads = {}, {}, {}, {}, {}, {}, {}
     g_fd = None
     for solver in SOLVERS:
         tol, err = _wp.matched_tolerance(model, f"epcjax {solver}", cv_err)
         tols[solver], errs[solver] = tol, err
-        lam0, plain, sens, grad, tight_loss = epcjax_fns(model, solver, tol)
-        sens_fns[solver] = sens
+        lam0, plain, sens, grad, loss = compiled[solver] = epcjax_fns(model, solver)
         rows = {
-            f"epcjax {solver} plain solve": lambda f=plain: f(lam0).block_until_ready(),
-            f"epcjax {solver} S(t), jacfwd, 6 params": lambda f=sens: f(lam0).block_until_ready(),
-            f"epcjax {solver} reverse gradient (jax.grad)": lambda f=grad: f(lam0).block_until_ready(),
+            f"epcjax {solver} plain solve": lambda f=plain, tol=tol: f(lam0, tol).block_until_ready(),
+            f"epcjax {solver} S(t), jacfwd, 6 params": lambda f=sens, tol=tol: f(lam0, tol).block_until_ready(),
+            f"epcjax {solver} reverse gradient (jax.grad)": lambda f=grad, tol=tol: f(lam0, tol).block_until_ready(),
         }
         for k, f in rows.items():
             t = time.perf_counter()
-            f()
+            out = np.asarray(f())
             first[k] = time.perf_counter() - t
             print(f"{k} (rtol {tol:g}): first call {first[k]:.1f} s", flush=True)
+            if "S(t)" in k:
+                S_t1[solver] = out[-1]
+            elif "gradient" in k:
+                grads[solver] = out
         fns.update(rows)
-        grads[solver] = np.asarray(grad(lam0))
-        if g_fd is None:
-            g_fd = fd_gradient(tight_loss, lam0)
+        if g_fd is None:  # central differences of the Rodas5P loss at rtol 1e-10
+            g_fd = fd_gradient(lambda lam: loss(lam, 1e-10), lam0)
     # S(t) work-precision: the RMS error of S over the whole grid (normalised per state scale and
     # parameter value) against a Rodas5P jacfwd at rtol 1e-10, versus wall time, per tolerance
+    # (the S(t) executables above: new tolerances do not recompile)
     norm = np.asarray(epcjax.make_model(model).state_scale)[None, :, None] / np.asarray(lam0)[None, None, :]
-    S_ref = None
+    S_ref = np.asarray(compiled[SOLVERS[0]][2](lam0, 1e-10))
     sens_wp = {}
     for solver in SOLVERS:
-        _, _, sens_tol, _, _ = epcjax_fns(model, solver, None)
-        if S_ref is None:
-            S_ref = np.asarray(sens_tol(lam0, 1e-10))
+        sens_tol = compiled[solver][2]
         rows = []
         for tol in SENS_WP_TOLS:
             sens_tol(lam0, tol).block_until_ready()
@@ -157,7 +153,7 @@ def main(argv=None) -> dict:
     def rel(a, b):
         return float(np.max(np.abs((a - b) / sc)) / np.max(np.abs(b / sc)))
 
-    agreement = {f"epcjax_{s}_vs_cvodes_1e-10": rel(np.asarray(sens_fns[s](lam0))[-1], S_tight) for s in SOLVERS}
+    agreement = {f"epcjax_{s}_vs_cvodes_1e-10": rel(S_t1[s], S_tight) for s in SOLVERS}
     agreement["cvodes_1e-6_vs_cvodes_1e-10"] = rel(S_cv, S_tight)
     g_err = {s: float(np.max(np.abs((grads[s] - g_fd) * lam_np)) / np.max(np.abs(g_fd * lam_np)))
              if np.all(np.isfinite(grads[s])) else float("nan") for s in SOLVERS}  # fmt: skip

@@ -282,8 +282,8 @@ class ClutchCore(eqx.Module):
             only: fixed-step classical RK4 with ``rk4_substeps`` per interval and the input held
             at its value at the interval's start; against the adaptive solve on 64 x 300 random
             actions: max |x_pst error| 7e-8 m (6.9e-6 of X100 = 10 mm), |p_ch error| 0.9 Pa, return
-            1.3e-5 of 266, at 35x the env steps/s; docs/rl.md). The resolved value is
-            `ClutchCore.integrator_kind`.
+            1.3e-5 of 266, at 35x the env steps/s of the bare transition at batch 64; docs/rl.md).
+            The resolved value is `ClutchCore.integrator_kind`.
         rk4_substeps: RK4 steps per 5 ms interval [-].
         n_sub: plant samples per interval in ``info["x_fine"]`` (t_k + i Ts/n_sub, i < n_sub;
             the evaluation uses 5, i.e. the 1 ms grid of the controller benchmark) [-].
