@@ -13,10 +13,13 @@ rtol 1e-6 (`_wp.matched_tolerance`):
 
 For each: the plain solve (default adjoint); S(t) = d y(t) / d lambda on the whole grid by
 ``jax.jacfwd`` (``adjoint="forward"``); a reverse-mode gradient of a scalar (the RMS of p_ch and
-x_pst over the grid, scaled) by ``jax.grad`` (default checkpointed adjoint). Accuracy: S(t1)
-against CVODES at rtol 1e-10, and the gradient against central differences of Rodas5P solves
-at rtol 1e-10 (h = 1e-4 lambda) -- a gradient that is not finite or is off by more than 5 %
-does not count as met.
+x_pst over the grid, scaled) by ``jax.grad`` (default checkpointed adjoint: every step kept,
+``SolverConfig.checkpoints=None``), and the same with equinox's default ``sqrt(2 max_steps)``
+checkpoints (bounded memory; the backward pass recomputes steps). Accuracy: S(t1) against
+CVODES at rtol 1e-10; the gradient against central differences of Rodas5P solves at rtol 1e-10
+(h = 1e-4 lambda) and against forward mode (from S(t), same solver and tolerance) -- a gradient
+that is not finite, is off by more than 5 % from the differences or differs from forward mode
+by more than 1e-6 does not count as met.
 
 CasADi (rtol 1e-6): plain solve, forward sensitivities of the final state (the issue's figure),
 and of the whole trajectory. Round-robin timings, medians. Writes bench/results/gradients.json
@@ -26,6 +29,7 @@ and .md.
 from __future__ import annotations
 
 import argparse
+import math
 import time
 
 import equinox as eqx
@@ -40,6 +44,8 @@ from _common import machine, write
 
 SOLVERS = ("rodas5p", "ros34pw2")
 SENS_WP_TOLS = (1e-5, 1e-6, 3e-7, 1e-7)
+# equinox's default checkpoint count for max_steps = 100_000 (SolverConfig's default): sqrt(2 N)
+BOUNDED_CHECKPOINTS = math.floor(-1.5 + math.sqrt(2 * epcjax.SolverConfig().max_steps + 0.25)) + 1
 
 
 def epcjax_fns(model_name: str, solver: str):
@@ -51,21 +57,34 @@ def epcjax_fns(model_name: str, solver: str):
     scale = np.asarray(model.state_scale)
     cols = np.asarray([model.state_names.index("p_ch"), model.state_names.index("x_pst")])
 
-    def traj(lam, tol, adjoint):
+    def traj(lam, tol, adjoint, checkpoints=None):
         p = epcjax.params.replace(model.params, **dict(zip(peers.SENS_PARAMS, lam)))
         m = eqx.tree_at(lambda mm: mm.params, model, p)
-        cfg = epcjax.SolverConfig(solver=solver, rtol=tol, atol=tol, adjoint=adjoint)
+        cfg = epcjax.SolverConfig(solver=solver, rtol=tol, atol=tol, adjoint=adjoint, checkpoints=checkpoints)
         return epcjax.solve(m, setup.inputs, setup.y0, setup.t1, n_save=peers.N_SAVE, config=cfg, throw=False).y
 
-    def loss(lam, tol):
-        y = traj(lam, tol, "recursive")
+    def loss(lam, tol, checkpoints=None):
+        y = traj(lam, tol, "recursive", checkpoints)
         return jnp.sqrt(jnp.mean((y[:, cols] / scale[cols]) ** 2))
 
     # XLA's default options, as epcjax.solve compiles its Rosenbrock fast path
     plain = jax.jit(lambda lam, tol: traj(lam, tol, "recursive"))
     sens = jax.jit(jax.jacfwd(lambda lam, tol: traj(lam, tol, "forward")))
     grad = jax.jit(jax.grad(loss))
-    return lam0, plain, sens, grad, jax.jit(loss)
+    # bounded memory: equinox's default number of checkpoints, the backward pass recomputes steps
+    grad_bounded = jax.jit(jax.grad(lambda lam, tol: loss(lam, tol, BOUNDED_CHECKPOINTS)))
+    return lam0, plain, sens, grad, grad_bounded, jax.jit(loss)
+
+
+def loss_gradient_from_S(y, S, model_name: str) -> np.ndarray:
+    """d loss / d lambda from S(t) (forward mode): the reference the reverse gradient of the
+    same discretisation must equal to rounding. loss = sqrt(mean(q^2)), q = y[:, cols] / scale."""
+    model = epcjax.make_model(model_name)
+    cols = [model.state_names.index("p_ch"), model.state_names.index("x_pst")]
+    sc = np.asarray(model.state_scale)[cols]
+    q = np.asarray(y)[:, cols] / sc
+    Sq = np.asarray(S)[:, cols, :] / sc[None, :, None]
+    return np.mean(q[:, :, None] * Sq, axis=(0, 1)) / np.sqrt(np.mean(q**2))
 
 
 def fd_gradient(loss, lam0, rel: float = 1e-4) -> np.ndarray:
@@ -85,23 +104,30 @@ def main(argv=None) -> dict:
     model = args.model
     cv_err = _wp.cvodes_error(model, 1e-6)
     fns, first, tols, errs, compiled, S_t1, grads = {}, {}, {}, {}, {}, {}, {}
+    g_fwd, grads_bounded = {}, {}
     g_fd = None
     for solver in SOLVERS:
         tol, err = _wp.matched_tolerance(model, f"epcjax {solver}", cv_err)
         tols[solver], errs[solver] = tol, err
-        lam0, plain, sens, grad, loss = compiled[solver] = epcjax_fns(model, solver)
+        lam0, plain, sens, grad, grad_bounded, loss = compiled[solver] = epcjax_fns(model, solver)
         rows = {
             f"epcjax {solver} plain solve": lambda f=plain, tol=tol: f(lam0, tol).block_until_ready(),
             f"epcjax {solver} S(t), jacfwd, 6 params": lambda f=sens, tol=tol: f(lam0, tol).block_until_ready(),
             f"epcjax {solver} reverse gradient (jax.grad)": lambda f=grad, tol=tol: f(lam0, tol).block_until_ready(),
-        }
+            f"epcjax {solver} reverse gradient, {BOUNDED_CHECKPOINTS} checkpoints": lambda f=grad_bounded, tol=tol: f(lam0, tol).block_until_ready(),
+        }  # fmt: skip
         for k, f in rows.items():
             t = time.perf_counter()
             out = np.asarray(f())
             first[k] = time.perf_counter() - t
             print(f"{k} (rtol {tol:g}): first call {first[k]:.1f} s", flush=True)
-            if "S(t)" in k:
+            if "plain" in k:
+                y_plain = out
+            elif "S(t)" in k:
                 S_t1[solver] = out[-1]
+                g_fwd[solver] = loss_gradient_from_S(y_plain, out, model)
+            elif "checkpoints" in k:
+                grads_bounded[solver] = out
             elif "gradient" in k:
                 grads[solver] = out
         fns.update(rows)
@@ -157,9 +183,18 @@ def main(argv=None) -> dict:
     agreement["cvodes_1e-6_vs_cvodes_1e-10"] = rel(S_cv, S_tight)
     g_err = {s: float(np.max(np.abs((grads[s] - g_fd) * lam_np)) / np.max(np.abs(g_fd * lam_np)))
              if np.all(np.isfinite(grads[s])) else float("nan") for s in SOLVERS}  # fmt: skip
-    grad_ok = {s: bool(np.isfinite(g_err[s]) and g_err[s] < 0.05) for s in SOLVERS}
-    s_best = min(SOLVERS, key=lambda s: res[f"epcjax {s} S(t), jacfwd, 6 params"]["median_s"])
-    g_best = min((s for s in SOLVERS if grad_ok[s]), key=lambda s: res[f"epcjax {s} reverse gradient (jax.grad)"]["median_s"],
+    # reverse against forward mode through the same discretisation: equal to rounding when the
+    # backward pass replays the forward steps (epcjax._rosenbrock._quantise)
+    def rel_g(a, b):
+        return float(np.max(np.abs((a - b) * lam_np)) / np.max(np.abs(b * lam_np)))
+
+    rev_vs_fwd = {s: rel_g(grads[s], g_fwd[s]) for s in SOLVERS}
+    rev_vs_fwd.update({f"{s}, {BOUNDED_CHECKPOINTS} checkpoints": rel_g(grads_bounded[s], g_fwd[s]) for s in SOLVERS})
+    grad_ok = {s: bool(np.isfinite(g_err[s]) and g_err[s] < 0.05 and rev_vs_fwd[s] < 1e-6) for s in SOLVERS}
+    # the targets compare a derivative with a plain solve of the same solver and tolerance: the
+    # solver with the smallest such ratio is judged (both ratios are in the table and the summary)
+    s_best = min(SOLVERS, key=lambda s: res[f"epcjax {s} S(t), jacfwd, 6 params"]["x_own_plain_solve"])
+    g_best = min((s for s in SOLVERS if grad_ok[s]), key=lambda s: res[f"epcjax {s} reverse gradient (jax.grad)"]["x_own_plain_solve"],
                  default=None)  # fmt: skip
     s_row = res[f"epcjax {s_best} S(t), jacfwd, 6 params"]
     g_row = res[f"epcjax {g_best} reverse gradient (jax.grad)"] if g_best else None
@@ -171,6 +206,7 @@ def main(argv=None) -> dict:
     payload = {"machine": machine(), "model": model, "params": list(peers.SENS_PARAMS), "epcjax_tol": tols,
                "epcjax_nominal_error": errs, "cvodes_error_at_1e-6": cv_err, "rounds": args.rounds, "timings": res,
                "sensitivity_agreement_at_t1": agreement, "gradient_vs_central_differences": g_err,
+               "reverse_vs_forward_mode": rev_vs_fwd, "gradients_bounded_checkpoints": {s: grads_bounded[s].tolist() for s in SOLVERS},
                "gradient_fd": g_fd.tolist(), "gradients": {s: grads[s].tolist() for s in SOLVERS}, "sensitivity_work_precision": sens_wp,
                "targets": targets, "best_forward": f"epcjax {s_best} S(t), jacfwd, 6 params",
                "best_reverse": f"epcjax {g_best} reverse gradient (jax.grad)" if g_best else None}  # fmt: skip
@@ -188,7 +224,9 @@ def main(argv=None) -> dict:
     lines += ["", "S(t1) agreement (max normalised difference / max) with CVODES at rtol 1e-10: "
               + ", ".join(f"{k.replace('_vs_cvodes_1e-10', '').replace('_', ' ')} {v:.1e}" for k, v in agreement.items()) + ".",
               "Reverse gradient against central differences (Rodas5P rtol 1e-10), max normalised error: "
-              + ", ".join(f"{s} {g_err[s]:.1e}" for s in SOLVERS) + ".", ""]  # fmt: skip
+              + ", ".join(f"{s} {g_err[s]:.1e}" for s in SOLVERS) + ".",
+              "Reverse gradient against forward mode (from S(t), same solver and tolerance), max normalised difference: "
+              + ", ".join(f"{s} {v:.1e}" for s, v in rev_vs_fwd.items()) + ".", ""]  # fmt: skip
     lines += [f"- {k}: {'met' if v else 'NOT met'}" for k, v in targets.items()] + [""]
     lines += ["S(t) work-precision (RMS error of S over the grid, normalised, against Rodas5P jacfwd at rtol 1e-10; "
               "best of 2 runs):", "", "| rtol | " + " | ".join(f"{s} time [s] | {s} error" for s in SOLVERS) + " |",

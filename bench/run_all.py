@@ -119,7 +119,10 @@ def summary(runs: list[dict]) -> str:
         a = gr["sensitivity_agreement_at_t1"]
         L += ["", "S(t1) agreement with CVODES 1e-10: " + ", ".join(f"{k} {v:.1e}" for k, v in a.items())
               + "; reverse gradient vs central differences: "
-              + ", ".join(f"{k} {v:.1e}" for k, v in gr["gradient_vs_central_differences"].items()) + ".", ""]  # fmt: skip
+              + ", ".join(f"{k} {v:.1e}" for k, v in gr["gradient_vs_central_differences"].items())
+              + ("; reverse vs forward mode (same discretisation): "
+                 + ", ".join(f"{k} {v:.1e}" for k, v in gr["reverse_vs_forward_mode"].items())
+                 if "reverse_vs_forward_mode" in gr else "") + ".", ""]  # fmt: skip
         targets.append(("S(t) of M0, 6 params, faster than CVODES forward sensitivities",
                         f"{gr['best_forward']} {s_t['median_s']:.2f} s vs CVODES final-state sens {c_t['median_s']:.2f} s",
                         s_t["median_s"] < c_t["median_s"]))  # fmt: skip

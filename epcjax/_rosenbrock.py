@@ -60,6 +60,7 @@ FACMIN = 0.2
 FACMAX = 6.0
 SAVE_WINDOW = 8  # at most this many output times per step (steps are capped to it): no inner loop
 INV_MAX_N = 24  # up to this size the stage solves use W^-1 (a matvec each), above an LU
+H_BITS = 9  # significant bits of the step size (`_quantise`)
 _EXPERIMENT = {"linsolve": "auto"}  # switch for the per-step benchmarks
 
 
@@ -236,6 +237,24 @@ def _fd_jacobian(f, t, z, sparsity: Sparsity | None = None):
     return F[0], jnp.where(jnp.asarray(sparsity.pattern), J, 0.0)
 
 
+def _quantise(h):
+    """``h`` rounded down to ``H_BITS`` significant bits (exact: frexp, a power-of-two scaling,
+    floor, ldexp).
+
+    Why: reverse mode replays steps from checkpoints (`eqxi.while_loop(kind="checkpointed")`),
+    and XLA compiles the replay differently from the forward pass, so its values differ in the
+    last bit. The step-size controller feeds those differences back into h, and M0's step
+    sequence (valve impacts) amplifies them: measured on M0 clutching, the replayed steps drifted
+    from the forward ones (t off by 5e-7 s after 4500 steps, 759 of ~5000 accept decisions
+    flipped) and the reverse gradient was wrong by 0.6-28 % (mu_pst) against forward mode. With
+    h on a grid of relative spacing at most 2^(1 - H_BITS) a last-bit difference in the error estimate
+    moves h only if it lies within that bit of a grid point, so the replay takes exactly the
+    forward pass's steps (checked by tests/test_fastpath.py::test_reverse_replays_the_steps).
+    The controller loses less than 2^(1 - H_BITS) (0.4 %) of each step."""
+    m, e = jnp.frexp(h)
+    return jnp.ldexp(jnp.floor(m * float(2**H_BITS)) / float(2**H_BITS), e)
+
+
 def _combine(coefs: np.ndarray, Ks: list, like):
     """sum_j coefs[j] Ks[j] with the coefficients as constants (zeros skipped)."""
     acc = None
@@ -265,6 +284,7 @@ def integrate(
     autonomous: bool = False,
     fixed_steps: int = 0,
     sparsity: Sparsity | None = None,
+    checkpoints: int | None = None,
 ) -> Result:
     """Integrate dz/dt = f(t, z) from ``t0`` to ``t1``, saving on ``ts`` (non-decreasing, inside
     [t0, t1]).
@@ -279,6 +299,10 @@ def integrate(
         kind: ``"lax"`` (forward-mode AD) or ``"checkpointed"`` (reverse-mode AD).
         autonomous: f does not depend on t within a step (skip df/dt).
         sparsity: a `Sparsity` of df/dz (fewer evaluations for the Jacobian), or ``None``.
+        checkpoints: ``kind="checkpointed"`` only: step states kept for the backward pass;
+            ``None``: all ``max_steps`` (nothing is recomputed; memory ``max_steps`` carries,
+            allocated only under reverse-mode AD), else at most this many (the backward pass
+            recomputes steps from them; `_quantise` keeps the replay on the forward steps).
         fixed_steps: ``N > 0``: exactly N equal steps, no error control and no landing on
             switching instants (each step holds the input of its start); for short intervals
             with a constant input (the 5 ms control steps of a sampled-data loop).
@@ -423,7 +447,7 @@ def integrate(
         fac_ok = jnp.clip(fac_ok, FACMIN, jnp.where(st.prev_rejected, 1.0, FACMAX))
         fac_rej = jnp.clip(SAFETY * inv_err ** (1.0 / k_err), FACMIN, SAFETY)
         fac = jnp.where(accept, fac_ok, jnp.where(finite, fac_rej, 0.25))
-        h_next = jax.lax.stop_gradient(h * fac)
+        h_next = _quantise(jax.lax.stop_gradient(h * fac))
         tiny = h_next < 16.0 * jnp.finfo(dtype).eps * jnp.maximum(jnp.abs(t), 1.0)
         if fixed:
             h_next = h_fixed
@@ -457,6 +481,11 @@ def integrate(
         ys=jnp.full((nts + (0 if fixed else 1), n), jnp.inf, dtype),
         num_steps=zero, num_accepted=zero, num_rejected=zero, result=jnp.asarray(SUCCESS, jnp.int32),
     )  # fmt: skip
-    final = eqxi.while_loop(cond, body, init, max_steps=max_steps, buffers=lambda st: st.ys, kind=kind)
+    # every step kept (checkpoints == max_steps) is equinox's special case without recomputation
+    # and without the treeverse bookkeeping: M0 clutching's reverse gradient 0.80 s against
+    # 2.00 s with equinox's default sqrt(2 max_steps) checkpoints (ros34pw2; bench/gradients.py)
+    ck = max_steps if checkpoints is None else min(int(checkpoints), max_steps)
+    final = eqxi.while_loop(cond, body, init, max_steps=max_steps, buffers=lambda st: st.ys, kind=kind,
+                            **({"checkpoints": ck} if kind == "checkpointed" else {}))  # fmt: skip
     result = jnp.where(final.t >= t1, SUCCESS, jnp.where(final.result != SUCCESS, final.result, MAX_STEPS))
     return Result(final.ys[:nts], final.z, final.t, final.num_steps, final.num_accepted, final.num_rejected, result)

@@ -73,6 +73,16 @@ class SolverConfig(eqx.Module):
             ``bench/throughput.py`` checks its error against the adaptive solve (M1: slow
             convergence in v_pst, see docs/performance.md). Refused (ValueError) for M0, where
             fixed Rosenbrock steps diverge (`epcjax._hotpath.FIXED_STEP_UNSAFE`).
+        checkpoints: reverse mode (``adjoint="recursive"``) only: how many step states the
+            backward pass keeps (static). ``None`` (the default): on the Rosenbrock path every
+            step's (``max_steps`` slots, allocated only under reverse-mode AD: about
+            ``max_steps * (n + 4) * 8`` bytes per solve, 15.6 MB for M0 at 100_000 steps), so no
+            step is recomputed (M0 clutching, ros34pw2: a reverse gradient 3.9x a solve, against
+            9.7x with equinox's default of ``sqrt(2 max_steps)`` checkpoints; docs/performance.md); on the
+            diffrax paths diffrax's default. An int bounds the memory of vmapped reverse-mode
+            solves: the backward pass then recomputes steps from the checkpoints (online
+            treeverse), with the same result (the step sizes are quantised so that a replay takes
+            the forward pass's steps, `epcjax._rosenbrock._quantise`).
     """
 
     solver: str = eqx.field(static=True, default="rodas5p")
@@ -85,6 +95,7 @@ class SolverConfig(eqx.Module):
     max_steps: int = eqx.field(static=True, default=100_000)
     adjoint: str = eqx.field(static=True, default="recursive")
     fixed_steps: int = eqx.field(static=True, default=0)
+    checkpoints: int | None = eqx.field(static=True, default=None)
 
     def __check_init__(self):
         if self.solver not in SOLVERS:
@@ -103,6 +114,8 @@ class SolverConfig(eqx.Module):
         if self.fixed_steps < 0 or (self.fixed_steps > 0 and self.solver not in ROSENBROCK):
             raise ValueError(f"SolverConfig.fixed_steps must be 0 or, with a Rosenbrock solver {sorted(ROSENBROCK)}, "
                              f"> 0; got {self.fixed_steps} with {self.solver!r}")  # fmt: skip
+        if self.checkpoints is not None and (isinstance(self.checkpoints, bool) or not isinstance(self.checkpoints, (int, np.integer)) or self.checkpoints < 1):
+            raise ValueError(f"SolverConfig.checkpoints must be None or an integer >= 1, got {self.checkpoints!r}")
 
 
 class SolveError(RuntimeError):
@@ -188,7 +201,7 @@ def _make_solver(config: SolverConfig):
 
 def _make_adjoint(config: SolverConfig):
     return {
-        "recursive": diffrax.RecursiveCheckpointAdjoint(),
+        "recursive": diffrax.RecursiveCheckpointAdjoint(checkpoints=config.checkpoints),
         "forward": diffrax.ForwardMode(),
         "direct": diffrax.DirectAdjoint(),
     }[config.adjoint]
@@ -215,7 +228,7 @@ def _solve_rosenbrock(model, inputs, y0, t0, t1, ts, config: SolverConfig) -> Tr
         rtol=config.rtol, atol=config.atol, dt0=config.dt0, pcoeff=config.pcoeff, icoeff=config.icoeff,
         max_steps=config.max_steps, kind="lax" if config.adjoint == "forward" else "checkpointed",
         tableau=ROSENBROCK[config.solver], autonomous=_hotpath.time_independent(model, inputs),
-        fixed_steps=config.fixed_steps, sparsity=_hotpath.jacobian_sparsity(model),
+        fixed_steps=config.fixed_steps, sparsity=_hotpath.jacobian_sparsity(model), checkpoints=config.checkpoints,
     )  # fmt: skip
     return Trajectory(
         t=ts,

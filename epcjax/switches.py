@@ -42,8 +42,15 @@ Edge = Literal["centre", "above"]
 
 
 def _band_coordinate(x, w, edge: Edge):
+    """(x - lo) / w clipped to [0, 1], written with selects rather than ``jnp.clip``: same values
+    (NaN stays NaN), and the derivative is a select of the tangent, where ``jnp.clip``'s max/min
+    derivative (``_balanced_eq``: a select divided by a select) is a division XLA will not fuse
+    into the tangents: on M0 that was 120 extra kernels per step of S(t), each launched on its
+    own (docs/performance.md). The two differ only in the derivative at t = 0 and t = 1 exactly
+    (1 against 1/2), where every switch built on it has a zero or branch-selected slope."""
     lo = -0.5 * w if edge == "centre" else 0.0
-    return jnp.clip((x - lo) / w, 0.0, 1.0)
+    t = (x - lo) / w
+    return jnp.where(t < 0.0, 0.0, jnp.where(t > 1.0, 1.0, t))
 
 
 def step(x: ArrayLike, w: float | None, edge: Edge = "centre"):

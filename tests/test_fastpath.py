@@ -164,6 +164,47 @@ def test_ros34pw2_order_and_dense_output():
         assert err_grid < 100 * tol
 
 
+def _vdp_mu_loss(mu, kind, checkpoints):
+    """sum of x over an output grid of a forced van der Pol run (Rodas5P, rtol 1e-10, ~170 steps)."""
+    from epcjax import _rosenbrock as R
+
+    def rhs(t_start, t_stop):
+        return lambda t, z: jnp.stack([z[1], mu * (1.0 - z[0] ** 2) * z[1] - z[0] + jnp.sin(t)])
+
+    r = R.integrate(rhs, jnp.asarray([2.0, 0.0]), 0.0, 3.0, jnp.linspace(0.0, 3.0, 31), None, rtol=1e-10, atol=1e-10,
+                    dt0=1e-5, pcoeff=0.0, icoeff=1.0, max_steps=3000, kind=kind, checkpoints=checkpoints)  # fmt: skip
+    return jnp.sum(r.ys[:, 0])
+
+
+def test_reverse_replays_the_steps():
+    """Reverse mode equals forward mode to rounding when the backward pass recomputes the steps
+    from 16 checkpoints (online treeverse; with every step kept, the default, nothing is
+    recomputed: test_derivatives_forward_and_reverse). The recomputed steps are compiled differently from the forward pass (last-bit differences);
+    without the quantised step sizes of `epcjax._rosenbrock._quantise` the replay took other steps
+    and this gradient was off by ~1e-5 (M0 clutching: up to 28 %; docs/performance.md)."""
+    g_fwd = float(jax.jit(jax.jacfwd(lambda m: _vdp_mu_loss(m, "lax", None)))(5.0))
+    g_rev = float(jax.jit(jax.grad(lambda m: _vdp_mu_loss(m, "checkpointed", 16)))(5.0))
+    assert abs(g_rev / g_fwd - 1.0) < 1e-11, (g_rev, g_fwd)
+
+
+def test_quantised_step_sizes():
+    """`_quantise` rounds down to H_BITS significant bits, idempotent and within 2^(1-H_BITS)."""
+    from epcjax import _rosenbrock as R
+
+    h = jnp.asarray(np.random.default_rng(0).uniform(1e-9, 1e-2, 1000))
+    q = R._quantise(h)
+    assert np.all(q <= h) and np.all(q > h * (1 - 2.0 ** (1 - R.H_BITS)))
+    assert np.array_equal(np.asarray(R._quantise(q)), np.asarray(q))
+    m, _ = np.frexp(np.asarray(q))
+    assert np.all(m * 2**R.H_BITS == np.floor(m * 2**R.H_BITS))
+
+
+def test_bad_checkpoints_rejected():
+    for bad in (0, -3, True, 2.5):
+        with pytest.raises(ValueError, match="checkpoints must be None or an integer >= 1"):
+            epcjax.SolverConfig(checkpoints=bad)
+
+
 def test_fixed_steps_match_adaptive_on_a_control_interval():
     m2 = epcjax.make_model("m2")
     y = jnp.asarray([3.2e5, 0.01, 8e-3])
