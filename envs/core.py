@@ -486,7 +486,10 @@ class ClutchCore(eqx.Module):
         else:
             load = a[0] * A_s + a[1] * A_b
             exh = a[2] * A_s + a[3] * A_b
-            ic1 = (load > 0) & (exh > 0)
+            # IC1 is decided on the duties, not on the flow areas: a tiny duty times an area of
+            # ~1e-6 m^2 underflows to a subnormal, which XLA flushes to zero (found by hypothesis:
+            # a load duty of 2.2e-308 next to a full exhaust duty passed unprojected)
+            ic1 = jnp.any(a[:2] > 0) & jnp.any(a[2:] > 0)
             keep_load = load >= exh
             duty = jnp.where(ic1, jnp.where(keep_load, a * jnp.array([1.0, 1, 0, 0]), a * jnp.array([0.0, 0, 1, 1])), a)
         applied = duty if self.action == "duty" else a

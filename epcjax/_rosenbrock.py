@@ -245,8 +245,8 @@ def _quantise(h):
     and XLA compiles the replay differently from the forward pass, so its values differ in the
     last bit. The step-size controller feeds those differences back into h, and M0's step
     sequence (valve impacts) amplifies them: measured on M0 clutching, the replayed steps drifted
-    from the forward ones (t off by 5e-7 s after 4500 steps, 759 of ~5000 accept decisions
-    flipped) and the reverse gradient was wrong by 0.6-28 % (mu_pst) against forward mode. With
+    from the forward ones (t off by 5e-7 s after 4500 steps, 759 replayed accept decisions
+    flipped) and the reverse gradient was wrong by 0.6-23 % (mu_pst) against forward mode. With
     h on a grid of relative spacing at most 2^(1 - H_BITS) a last-bit difference in the error estimate
     moves h only if it lies within that bit of a grid point, so the replay takes exactly the
     forward pass's steps (checked by tests/test_fastpath.py::test_reverse_replays_the_steps).

@@ -181,7 +181,7 @@ def test_reverse_replays_the_steps():
     from 16 checkpoints (online treeverse; with every step kept, the default, nothing is
     recomputed: test_derivatives_forward_and_reverse). The recomputed steps are compiled differently from the forward pass (last-bit differences);
     without the quantised step sizes of `epcjax._rosenbrock._quantise` the replay took other steps
-    and this gradient was off by ~1e-5 (M0 clutching: up to 28 %; docs/performance.md)."""
+    and this gradient was off by ~1e-5 (M0 clutching: up to 23 %; docs/performance.md)."""
     g_fwd = float(jax.jit(jax.jacfwd(lambda m: _vdp_mu_loss(m, "lax", None)))(5.0))
     g_rev = float(jax.jit(jax.grad(lambda m: _vdp_mu_loss(m, "checkpointed", 16)))(5.0))
     assert abs(g_rev / g_fwd - 1.0) < 1e-11, (g_rev, g_fwd)

@@ -141,6 +141,7 @@ def test_seeding_is_reproducible(m1_env):
 @settings(max_examples=40, deadline=None)
 @given(st.lists(st.floats(-2.0, 3.0), min_size=4, max_size=4))
 @example([0.0, 2.2250738585e-313, 0.0, 1.0])  # a subnormal duty (found by hypothesis)
+@example([0.0, 2.2250738585072014e-308, 0.0, 1.0])  # smallest normal duty: its flow area underflows (found by hypothesis)
 def test_duty_decoding_always_satisfies_ic1_and_the_box(a):
     core = ClutchCore(model="m1", action="duty")
     from epcjax.params import default_params
@@ -150,11 +151,10 @@ def test_duty_decoding_always_satisfies_ic1_and_the_box(a):
     duty = np.asarray(duty)
     assert np.all((duty >= 0) & (duty <= 1))
     assert not (duty[:2].sum() > 0 and duty[2:].sum() > 0)  # IC1: never load and exhaust together
-    # in JAX's arithmetic: XLA on the CPU flushes subnormals to zero, so a duty of 1e-313 commands no
-    # representable flow area there, while NumPy would keep it
+    # in JAX's arithmetic: XLA on the CPU flushes subnormals to zero, so a duty of 1e-313 is no duty
+    # there, while NumPy would keep it
     c = jnp.clip(jnp.asarray(a, dtype=float), 0, 1)
-    p = default_params("m1")
-    A_s, A_b = p.small.A_eff, p.big.A_eff
-    # IC1 is flagged iff both directions have a (representable) commanded flow area
-    assert bool(ic1) == bool((c[0] * A_s + c[1] * A_b > 0) & (c[2] * A_s + c[3] * A_b > 0))
+    # IC1 is flagged iff both directions are commanded (a positive duty on a load and an exhaust
+    # valve), also where duty x flow area underflows (2.2e-308)
+    assert bool(ic1) == bool(jnp.any(c[:2] > 0) & jnp.any(c[2:] > 0))
     assert bool(cmd.ic1_ok())
