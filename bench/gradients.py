@@ -48,14 +48,19 @@ SENS_WP_TOLS = (1e-5, 1e-6, 3e-7, 1e-7)
 BOUNDED_CHECKPOINTS = math.floor(-1.5 + math.sqrt(2 * epcjax.SolverConfig().max_steps + 0.25)) + 1
 
 
+def _loss_columns(model):
+    """The loss's state columns (p_ch, x_pst) and their scales."""
+    cols = np.asarray([model.state_names.index("p_ch"), model.state_names.index("x_pst")])
+    return cols, np.asarray(model.state_scale)[cols]
+
+
 def epcjax_fns(model_name: str, solver: str):
     """Jitted plain solve, S(t) (jacfwd) and reverse gradient of one solver, each called as
     ``fn(lam, tol)`` (tolerances are leaves: one compilation serves every tolerance)."""
     model = epcjax.make_model(model_name)
     setup = epcjax.get_scenario("clutching").setup(model_name)
     lam0 = jnp.asarray([peers.NOMINAL[k] for k in peers.SENS_PARAMS])
-    scale = np.asarray(model.state_scale)
-    cols = np.asarray([model.state_names.index("p_ch"), model.state_names.index("x_pst")])
+    cols, sc = _loss_columns(model)
 
     def traj(lam, tol, adjoint, checkpoints=None):
         p = epcjax.params.replace(model.params, **dict(zip(peers.SENS_PARAMS, lam)))
@@ -65,7 +70,7 @@ def epcjax_fns(model_name: str, solver: str):
 
     def loss(lam, tol, checkpoints=None):
         y = traj(lam, tol, "recursive", checkpoints)
-        return jnp.sqrt(jnp.mean((y[:, cols] / scale[cols]) ** 2))
+        return jnp.sqrt(jnp.mean((y[:, cols] / sc) ** 2))
 
     # XLA's default options, as epcjax.solve compiles its Rosenbrock fast path
     plain = jax.jit(lambda lam, tol: traj(lam, tol, "recursive"))
@@ -79,9 +84,7 @@ def epcjax_fns(model_name: str, solver: str):
 def loss_gradient_from_S(y, S, model_name: str) -> np.ndarray:
     """d loss / d lambda from S(t) (forward mode): the reference the reverse gradient of the
     same discretisation must equal to rounding. loss = sqrt(mean(q^2)), q = y[:, cols] / scale."""
-    model = epcjax.make_model(model_name)
-    cols = [model.state_names.index("p_ch"), model.state_names.index("x_pst")]
-    sc = np.asarray(model.state_scale)[cols]
+    cols, sc = _loss_columns(epcjax.make_model(model_name))
     q = np.asarray(y)[:, cols] / sc
     Sq = np.asarray(S)[:, cols, :] / sc[None, :, None]
     return np.mean(q[:, :, None] * Sq, axis=(0, 1)) / np.sqrt(np.mean(q**2))

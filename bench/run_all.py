@@ -220,7 +220,7 @@ def summary(runs: list[dict]) -> str:
         notes.append(f"Gradients measured at {gr['machine']['date']} on {gr['machine']['cpu']} (load "
                      f"{gr['machine']['load_avg_1min']:.1f}), not with the rest of this summary: compare its ratios, "
                      "not its absolute times, with the other sections. The W-method ros34pw2 holds its Jacobian "
-                     "for AD; why the reverse gradient stays far above 4x a solve: docs/performance.md.")
+                     "for AD; the derivative work (replayed steps, kept checkpoints, kernels per tangent step): docs/performance.md.")
     if tp:
         notes.append("The CVODES loop rates are measured once per model in the throughput run and are as noisy as the "
                      "machine: compare them with the single-run CVODES medians of the head-to-head above.")

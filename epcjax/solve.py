@@ -57,8 +57,8 @@ class SolverConfig(eqx.Module):
             (non-stiff M2), or the Rosenbrock methods ``"rodas5p"``/``"rodas4"`` (stiff M0/M1: one
             Jacobian per step, `epcjax._rosenbrock`; ``root_finder`` does not apply to them) and
             the W-method ``"ros34pw2"`` (order 3; its Jacobian is held constant for AD, exact for a
-            W-method: S(t) and gradients of M0 about 3-4x cheaper at equal accuracy than through
-            Rodas5P, a 1.7x slower plain solve; docs/performance.md).
+            W-method: on M0 clutching at 2e-6, S(t) 0.63 s against Rodas5P's 1.86 s, a reverse
+            gradient 0.80 s against 0.88 s, a 1.9x slower plain solve; docs/performance.md).
         root_finder: ``"newton"`` (optimistix.Newton, re-linearised every iteration),
             ``"chord"`` (one Jacobian per step) or ``"verychord"`` (diffrax's default) (static).
         rtol, atol: step-control tolerances; ``atol`` in units of the model's state scale.
