@@ -9,8 +9,15 @@ import jax
 from epcjax.solve import _CPU_COMPILER_OPTIONS as CPU_OPTIONS  # one table for the package
 
 
-def jit(fn, **kw):
-    """`jax.jit(fn, **kw)` plus `CPU_OPTIONS` on the CPU backend."""
+# XLA's backend (LLVM) optimisation off: on the 2-core CPU about half the compile time of a
+# BPTT update or a PPO chunk, at slower steps; for short runs whose time is mostly compilation
+# (``fast_compile=True`` of `training.apg.train_apg` and `training.ppo.train_ppo`, the tests).
+FAST_COMPILE_OPTIONS = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+
+
+def jit(fn, fast_compile: bool = False, **kw):
+    """`jax.jit(fn, **kw)` plus `CPU_OPTIONS` (and `FAST_COMPILE_OPTIONS` with
+    ``fast_compile``) on the CPU backend."""
     if jax.default_backend() == "cpu":
-        kw.setdefault("compiler_options", CPU_OPTIONS)
+        kw.setdefault("compiler_options", CPU_OPTIONS | (FAST_COMPILE_OPTIONS if fast_compile else {}))
     return jax.jit(fn, **kw)

@@ -79,6 +79,9 @@ def _modes_at(model, inputs, t, y, friction, direction):
 
 def _friction_at_rest(model, inputs, t, y):
     """The friction phase of a piston at rest: stick if |F_applied| <= F_c, else slip towards F_applied."""
+    # t and y as arrays: equinox's filter_jit treats a Python float as static, and a new phase
+    # start time would recompile (~1 s each on the CPU; 30 s of a 1.4 s clutching run)
+    t, y = jnp.asarray(t, dtype=float), jnp.asarray(y, dtype=float)
     applied, F_c = (float(v) for v in _forces_jit(model, inputs, t, y))
     if abs(applied) <= F_c:
         return STICK, 0.0

@@ -6,8 +6,13 @@ import numpy as np
 
 from epcjax.cli import build_parser, main
 from epcjax.models.m0 import STATE_NAMES
+from tests.conftest import N_SAVE
 
-T1, DT = "0.08", "1e-3"  # a short horizon: the files, not the physics, are under test here
+# A short horizon for the single-model run (the files, not the physics, are under test here);
+# both runs save N_SAVE samples, the output-grid length of the session's scenario runs
+# (tests/conftest.py), so they reuse those compilations instead of compiling their own.
+T1, DT = "0.08", repr(0.08 / (N_SAVE - 1))
+DT_DEFAULT = repr(1.4 / (N_SAVE - 1))  # the default job: the whole clutching scenario (1.4 s)
 
 
 def test_help_explains_every_command():
@@ -16,7 +21,7 @@ def test_help_explains_every_command():
 
 
 def test_default_job_writes_everything(tmp_path):
-    assert main(["simulate", "--t1", T1, "--dt-save", DT, "--out", str(tmp_path), "--no-progress"]) == 0
+    assert main(["simulate", "--dt-save", DT_DEFAULT, "--out", str(tmp_path), "--no-progress"]) == 0
     for name in ("m0", "m1", "m2"):
         for ext in ("npz", "csv"):
             assert (tmp_path / f"clutching-{name}.{ext}").is_file()
@@ -27,7 +32,7 @@ def test_default_job_writes_everything(tmp_path):
     z = np.load(tmp_path / "clutching-m0.npz")
     expect = ["t", *STATE_NAMES, "u_term_sl", "u_term_bl", "u_term_se", "u_term_be", "T_ch"]
     assert list(z["columns"]) == expect
-    assert z["t"][-1] == float(T1) and len(z["t"]) == 81
+    assert z["t"][-1] == 1.4 and len(z["t"]) == N_SAVE
     header = (tmp_path / "clutching-m0.csv").read_text().splitlines()[0]
     assert header.split(",") == expect
     z1 = np.load(tmp_path / "clutching-m1.npz")

@@ -8,6 +8,7 @@ import importlib
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 
 import epcjax
 from epcjax.inputs import adapt_to_model
@@ -69,3 +70,22 @@ def test_public_solve_does_not_recompile():
     # and the cache does register a real change of structure (a longer output grid)
     epcjax.solve(model, inputs, y0, t1, n_save=10, config=cfg)
     assert _compilations() == before + 1
+
+
+def test_hybrid_friction_decision_does_not_recompile(monkeypatch):
+    """The hard-mode (hybrid) solve decides stick or slip at every phase start through a jitted
+    force evaluation; a phase start time passed as a Python float was static to equinox's
+    filter_jit, so every phase recompiled it (~1 s each; 30 s of a 1.4 s clutching run)."""
+    hybrid = importlib.import_module("epcjax.hybrid")
+    traces = []
+
+    def counting(model, inputs, t, y):
+        traces.append(float(jnp.size(t)))  # runs once per trace
+        return hybrid._forces(model, inputs, t, y)
+
+    monkeypatch.setattr(hybrid, "_forces_jit", eqx.filter_jit(counting))
+    model = epcjax.make_model("m0", smoothing="hard")
+    setup = epcjax.get_scenario("clutching").setup("m0")
+    decisions = [hybrid._friction_at_rest(model, setup.inputs, t, np.asarray(setup.y0)) for t in (0.0, 0.25, 0.61, 1.3)]
+    assert len(traces) == 1, traces
+    assert all(d in ((hybrid.STICK, 0.0), (hybrid.SLIP, 1.0), (hybrid.SLIP, -1.0)) for d in decisions), decisions

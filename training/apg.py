@@ -29,6 +29,7 @@ M0's ``"flow"`` env (the dynamic decomposition with the measured valve character
 from __future__ import annotations
 
 import csv
+import functools
 import json
 import time
 from pathlib import Path
@@ -60,7 +61,8 @@ def train_apg(model: str = "m2", out_dir=None, iterations: int = 200, batch: int
               seed: int = 0, eval_every: int = 20, eval_episodes: int = 8, progress: bool = True,
               env_kwargs: dict | None = None, residual: str | None = None, residual_scale: float = 0.5,
               residual_mode: str = "action", w_residual: float = 0.0, residual_causal: bool = False,
-              residual_preview_keep: int | None = None) -> dict:  # fmt: skip
+              residual_preview_keep: int | None = None, w_act_smooth: float = 0.0, act_eps: float = 0.01,
+              fast_compile: bool = False) -> dict:  # fmt: skip
     """Train by BPTT; returns ``{"policy", "log", "wall_s", "compile_s", ...}`` and, with
     ``out_dir``, writes ``log.csv``, ``checkpoint/``, ``best/`` and ``train.json``.
 
@@ -71,7 +73,13 @@ def train_apg(model: str = "m2", out_dir=None, iterations: int = 200, batch: int
     ``residual_scale`` bounds the correction (action units / X100) and ``w_residual`` adds
     w_residual * mlp(obs)^2 per step to the cost (a correction only where it pays);
     ``residual_causal`` hides the future reference from the correction, ``residual_preview_keep``
-    shows it only the first that many preview samples."""
+    shows it only the first that many preview samples. ``w_act_smooth`` adds
+    ``w_act_smooth * a^2 / (a^2 + act_eps^2)`` per step and action component: a smooth count of
+    the intervals with a nonzero command (on M0 nearly every such interval opens a valve: the
+    dynamic decomposition's dead band is 1 % of the small valve, ~0.002 in action units), the
+    R7 term that the piecewise-constant env count cannot give a gradient. ``fast_compile`` compiles the update and
+    the evaluation with XLA's backend optimisation off (`envs._jit.FAST_COMPILE_OPTIONS`: about
+    half the compile time, slower updates; for short runs)."""
     from tqdm.auto import tqdm
 
     from envs.gym_env import build
@@ -88,15 +96,23 @@ def train_apg(model: str = "m2", out_dir=None, iterations: int = 200, batch: int
     _check_real("clip", clip, positive=True)
     _check_real("w_du", w_du, positive=False)
     _check_real("w_residual", w_residual, positive=False)
+    _check_real("w_act_smooth", w_act_smooth, positive=False)
+    _check_real("act_eps", act_eps, positive=True)
     if episode_steps % horizon:
         raise ValueError(f"episode_steps ({episode_steps}) must be a multiple of horizon ({horizon})")
     kw = env_config(model) if env_kwargs is None else dict(env_kwargs)
     core, params = build(model, episode_steps=episode_steps, **kw)
     key = jax.random.PRNGKey(seed)
     key, k_pol, k_env = jax.random.split(key, 3)
-    policy = MLPPolicy.init(k_pol, core.obs_dim, core.action_dim, hidden=hidden, squash="tanh")
+    n_out = core.action_dim
     if residual is not None:
         from . import residual as R
+
+        if residual_mode not in R.MODES:
+            raise ValueError(f"residual mode must be one of {R.MODES}, got {residual_mode!r}")
+        n_out = R.N_OUTPUTS[residual_mode]
+    policy = MLPPolicy.init(k_pol, core.obs_dim, n_out, hidden=hidden, squash="tanh")
+    if residual is not None:
 
         policy = R.make(core, params, R.zero_output(policy), base=residual, scale=residual_scale, mode=residual_mode,
                         causal=residual_causal, preview_keep=residual_preview_keep)
@@ -124,6 +140,8 @@ def train_apg(model: str = "m2", out_dir=None, iterations: int = 200, batch: int
             a = jax.vmap(lambda o, s: act(pol, o, s))(st.obs, st)
             obs, st2, r, te, tr, info = trans_b(jax.random.split(k, batch), st, a, params)
             cost = -r + w_du * jnp.sum((a - ap) ** 2, axis=-1)
+            if w_act_smooth > 0:  # a smooth count of the intervals with a nonzero valve command
+                cost = cost + w_act_smooth * jnp.sum(a**2 / (a**2 + act_eps**2), axis=-1)
             if residual is not None and w_residual > 0:
                 cost = cost + w_residual * jnp.sum(jax.vmap(pol.correction)(st.obs) ** 2, axis=-1)
             return (st2, a), cost
@@ -133,7 +151,7 @@ def train_apg(model: str = "m2", out_dir=None, iterations: int = 200, batch: int
 
     from envs._jit import jit
 
-    @jit
+    @functools.partial(jit, fast_compile=fast_compile)
     def update(tp, opt_state, states, a_prev, key):
         k_loss, k_reset = jax.random.split(key)
         (loss, (st_f, a_f, ep_cost)), g = eqx.filter_value_and_grad(window_loss, has_aux=True)(tp, states, a_prev, k_loss)
@@ -152,7 +170,7 @@ def train_apg(model: str = "m2", out_dir=None, iterations: int = 200, batch: int
         a_n = jnp.where(done[:, None], 0.0, jax.lax.stop_gradient(a_f))
         return tp_new, new_opt, st_n, a_n, loss, gnorm, ok
 
-    _, states = jit(reset_b)(jax.random.split(k_env, batch), params)
+    _, states = jit(reset_b, fast_compile=fast_compile)(jax.random.split(k_env, batch), params)
     a_prev = jnp.zeros((batch, core.action_dim))
     eval_params = params
     eval_keys = jax.random.split(jax.random.PRNGKey(10_000 + seed), eval_episodes)
@@ -161,7 +179,8 @@ def train_apg(model: str = "m2", out_dir=None, iterations: int = 200, batch: int
         out.mkdir(parents=True, exist_ok=True)
     meta = {"algo": "apg", "model": model, "env_id": f"epcjax/Clutch{model.upper()}-v0", "env_kwargs": {k: (v if isinstance(v, (int, float, str, bool)) else repr(v)) for k, v in kw.items()},
             "iterations": iterations, "batch": batch, "horizon": horizon, "episode_steps": episode_steps, "lr": lr,
-            "clip": clip, "w_du": w_du, "hidden": list(hidden), "seed": seed}  # fmt: skip
+            "clip": clip, "w_du": w_du, "w_act_smooth": w_act_smooth, "act_eps": act_eps, "hidden": list(hidden),
+            "seed": seed, "fast_compile": bool(fast_compile)}  # fmt: skip
     if residual is not None:
         meta.update(residual=residual, residual_scale=float(residual_scale), residual_mode=residual_mode,
                     w_residual=float(w_residual), residual_causal=bool(residual_causal),
@@ -175,7 +194,8 @@ def train_apg(model: str = "m2", out_dir=None, iterations: int = 200, batch: int
 
     def evaluate_now(it):
         pol = eqx.combine(train_p, static_p)
-        ret = eval_return(core, eval_params, pol if residual is not None else ObsPolicy(pol), eval_keys)
+        ret = eval_return(core, eval_params, pol if residual is not None else ObsPolicy(pol), eval_keys,
+                          fast_compile=fast_compile)
         return float(np.mean(ret)), float(np.std(ret)), pol
 
     m, s_, pol0 = evaluate_now(0)

@@ -180,14 +180,16 @@ class ObsPolicy(eqx.Module):
         return self.pol(obs)
 
 
-def eval_return(core: ClutchCore, params: EnvParams, policy, keys, n_steps: int | None = None) -> np.ndarray:
+def eval_return(core: ClutchCore, params: EnvParams, policy, keys, n_steps: int | None = None,
+                fast_compile: bool = False) -> np.ndarray:  # fmt: skip
     """Undiscounted return of ``policy(key, obs, state)`` (an `equinox.Module`: its weights are
     an argument of the cached compilation) on one episode per key (vmapped ``lax.scan`` over
-    ``n_steps``, default ``params.max_steps``; no auto-reset)."""
+    ``n_steps``, default ``params.max_steps``; no auto-reset); ``fast_compile``: see
+    `envs._jit.jit`."""
     from envs._jit import jit
 
     n = int(np.asarray(params.max_steps)) if n_steps is None else int(n_steps)
-    ck = (core, n)
+    ck = (core, n, bool(fast_compile))
     if ck not in _RET_CACHE:
 
         def run(policy, keys, params):
@@ -207,5 +209,5 @@ def eval_return(core: ClutchCore, params: EnvParams, policy, keys, n_steps: int 
 
             return jax.vmap(one)(keys)
 
-        _RET_CACHE[ck] = jit(run)
+        _RET_CACHE[ck] = jit(run, fast_compile=fast_compile)
     return np.asarray(_RET_CACHE[ck](policy, jnp.asarray(keys), params))

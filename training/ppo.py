@@ -70,7 +70,7 @@ def _deterministic_act(algo, ts):
 def train_ppo(env_id: str = "epcjax/ClutchM1-v0", out_dir=None, total_timesteps: int = 1_000_000,
               chunk_steps: int | None = None, seed: int = 0, env_kwargs: dict | None = None,
               eval_episodes: int = 8, hidden=(64, 64), activation: str = "tanh", progress: bool = True,
-              **ppo_kw) -> dict:  # fmt: skip
+              fast_compile: bool = False, **ppo_kw) -> dict:  # fmt: skip
     """Train PPO; returns ``{"policy", "log", "wall_s", "compile_s", ...}`` and, with
     ``out_dir``, writes ``log.csv``, ``checkpoint/`` (last), ``best/`` (best evaluation) and
     ``train.json``.
@@ -78,7 +78,8 @@ def train_ppo(env_id: str = "epcjax/ClutchM1-v0", out_dir=None, total_timesteps:
     ``total_timesteps``, ``num_envs``, ``num_steps`` and ``chunk_steps`` (default 8 PPO
     iterations) must be integers >= 1 (ValueError otherwise); ``chunk_steps`` is rounded down to
     a whole number (at least one) of iterations of ``num_envs * num_steps`` steps, and the run
-    to a whole number of chunks (``meta["total_timesteps"]``)."""
+    to a whole number of chunks (``meta["total_timesteps"]``). ``fast_compile`` compiles the
+    chunk with XLA's backend optimisation off (`envs._jit.FAST_COMPILE_OPTIONS`; for short runs)."""
     from .apg import _check_int
 
     cfg = dict(PPO_DEFAULTS)
@@ -122,7 +123,7 @@ def train_ppo(env_id: str = "epcjax/ClutchM1-v0", out_dir=None, total_timesteps:
     algo = algo.replace(eval_callback=eval_cb)
     from envs._jit import jit
 
-    train = jit(lambda ts: algo.train(train_state=ts))
+    train = jit(lambda ts: algo.train(train_state=ts), fast_compile=fast_compile)
     # strong (not weak) dtypes, float64 running statistics: train() returns the same types, so
     # the chunks share one compilation
     ts = _float64_rms(_strong(algo.init_state(jax.random.PRNGKey(seed))))

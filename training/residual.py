@@ -24,7 +24,9 @@ import jax.numpy as jnp
 from .policy import MLPPolicy
 
 
-MODES = ("action", "reference", "gain")
+MODES = ("action", "reference", "gain", "gain-gate")
+# correction outputs per mode: "gain-gate" has a second output, the gate on the SMC's action
+N_OUTPUTS = {"action": 1, "reference": 1, "gain": 1, "gain-gate": 2}
 
 
 class ResidualPolicy(eqx.Module):
@@ -35,6 +37,11 @@ class ResidualPolicy(eqx.Module):
       shaping; the sliding-mode loop does not fight it as it fights an additive action);
     * ``"gain"``: the SMC tracks ``x_ref (1 + scale * mlp(obs))``: the same shaping in proportion
       to the reference, so a zero reference stays zero (the piston is let go completely).
+    * ``"gain-gate"``: ``"gain"`` with ``mlp(obs)[0]``, and the SMC's action multiplied by a
+      gate ``1 + mlp(obs)[1]`` in [0, 2]: the correction can switch the SMC off (no valve
+      actuation, R7) where holding the valves closed tracks well enough. (On M0 SMC3 spends
+      1,260 of its 1,277 step-test actuations chattering between fill and exhaust while the
+      reference is constant and the piston within 0.5 mm of it; measured in docs/rl.md.)
 
     Attributes:
         base: the baseline `training.baselines.SMCPolicy`.
@@ -66,6 +73,9 @@ class ResidualPolicy(eqx.Module):
         c = self.correction(obs)
         if self.mode == "gain":
             return self.base(key, obs, state, shift=lambda r: self.scale * r * c[0])
+        if self.mode == "gain-gate":
+            a = self.base(key, obs, state, shift=lambda r: self.scale * r * c[0])
+            return a * (1.0 + c[1])
         if self.mode == "reference":
             from epcjax.control.base import X100
 
@@ -88,6 +98,9 @@ def make(core, params, mlp: MLPPolicy, base: str = "SMC3", scale: float = 0.5, m
 
     if mode not in MODES:
         raise ValueError(f"residual mode must be one of {MODES}, got {mode!r}")
+    n_out = mlp.weights[-1].shape[-1]
+    if n_out != N_OUTPUTS[mode]:
+        raise ValueError(f"residual mode {mode!r} needs a correction with {N_OUTPUTS[mode]} outputs, got {n_out}")
     if not (isinstance(scale, (int, float)) and 0.0 < float(scale) <= 2.0):
         raise ValueError(f"residual scale must be in (0, 2] (action units or X100), got {scale!r}")
     keep = 1 if causal else preview_keep

@@ -28,14 +28,20 @@ def register(sub) -> None:
                    "from scratch (training.residual)")
     p.add_argument("--residual-scale", type=float, default=0.5,
                    help="APG --residual: largest correction, in action units (default 0.5)")
-    p.add_argument("--residual-mode", choices=("action", "reference", "gain"), default="action",
-                   help="APG --residual: add the correction to the SMC's action or to the reference it tracks")
+    p.add_argument("--residual-mode", choices=("action", "reference", "gain", "gain-gate"), default="action",
+                   help="APG --residual: add the correction to the SMC's action or to the reference it tracks, scale "
+                        "the reference (gain), or scale it and gate the SMC's action (gain-gate)")
+    p.add_argument("--w-act-smooth", type=float, default=0.0,
+                   help="APG: cost weight of a smooth count of intervals with a nonzero command, a^2/(a^2+eps^2) (default 0)")
+    p.add_argument("--act-eps", type=float, default=0.01, help="APG --w-act-smooth: its eps in action units (default 0.01)")
     p.add_argument("--w-residual", type=float, default=0.0,
                    help="APG --residual: cost weight of the squared correction per step (default 0)")
     p.add_argument("--residual-causal", action="store_true",
                    help="APG --residual: hide the future reference (preview) from the correction")
     p.add_argument("--residual-preview-keep", type=int, default=None, metavar="K",
                    help="APG --residual: the correction sees only the first K reference preview samples")
+    p.add_argument("--fast-compile", action="store_true",
+                   help="compile with XLA's backend optimisation off: about half the compile time, slower steps (short runs)")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
     p.add_argument("--out", default="epcjax-out/train", help="output directory (default epcjax-out/train)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -62,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
         kw = {} if args.lr is None else {"learning_rate": args.lr}
         env_kw = dict(train_config(model), randomize=args.randomize, noise=args.noise)
         res = train_ppo(args.env, out_dir=out, total_timesteps=args.steps, seed=args.seed, num_envs=args.num_envs,
-                        progress=not args.no_progress, env_kwargs=env_kw, **kw)  # fmt: skip
+                        progress=not args.no_progress, env_kwargs=env_kw, fast_compile=args.fast_compile, **kw)  # fmt: skip
     else:
         from training.apg import train_apg
 
@@ -75,7 +81,8 @@ def run(args: argparse.Namespace) -> int:
                         lr=1e-3 if args.lr is None else args.lr, seed=args.seed, progress=not args.no_progress,
                         residual=args.residual, residual_scale=args.residual_scale,
                         residual_mode=args.residual_mode, w_residual=args.w_residual,
-                        residual_causal=args.residual_causal, residual_preview_keep=args.residual_preview_keep)  # fmt: skip
+                        residual_causal=args.residual_causal, residual_preview_keep=args.residual_preview_keep,
+                        w_act_smooth=args.w_act_smooth, act_eps=args.act_eps, fast_compile=args.fast_compile)  # fmt: skip
     from training.plots import learning_curve
 
     png = learning_curve(res["log"], out / "learning_curve.png", title=f"{args.algo.upper()} on {args.env}")

@@ -6,6 +6,7 @@ import jax
 import numpy as np
 import pytest
 
+from envs._jit import jit
 from envs.core import ClutchCore, make_core
 
 
@@ -40,7 +41,8 @@ def test_rk4_matches_the_adaptive_solve_on_random_actions():
 
             return jax.lax.scan(body, st, acts)[1]
 
-        out[integ] = [np.asarray(o) for o in jax.jit(roll)(keys, acts)]
+        # compiled with XLA's backend optimisation off: this short run is mostly compilation
+        out[integ] = [np.asarray(o) for o in jit(roll, fast_compile=True)(keys, acts)]
     (xa, pa, ra, fa), (xb, pb, rb, fb) = out["rk4"], out["adaptive"]
     assert not fa.any() and not fb.any()
     assert np.ptp(xb) > 1e-3  # the random actions move the piston

@@ -22,11 +22,19 @@ def env():
     return build("m2", **M2_KW)
 
 
-def _mlp(core, key=1, zero=True, sign=1.0):
+def _reset(core):
+    """The jitted reset of ``core`` (cached for the process): an eager reset dispatches op by op
+    and costs ~9 s here."""
+    from envs.gym_env import compiled
+
+    return compiled(core, batched=False)[0]
+
+
+def _mlp(core, key=1, zero=True, sign=1.0, n_out=1):
     from training import residual as R
     from training.policy import MLPPolicy
 
-    m = MLPPolicy.init(jax.random.PRNGKey(key), core.obs_dim, core.action_dim, hidden=(8,), squash="tanh")
+    m = MLPPolicy.init(jax.random.PRNGKey(key), core.obs_dim, n_out, hidden=(8,), squash="tanh")
     if zero:
         return R.zero_output(m)
     # a large correction of the given sign (+: more stroke / fill)
@@ -39,7 +47,7 @@ def _rollout(core, params, policy, n=20, seed=0, test="step"):
     # "step": the step test 5 intervals before its first step (0 -> 100 % at 0.5 s), the plant at
     # rest; "engagement": its start, the plant at rest at the reference (100 %)
     params = params.replace(ref_mode=test, max_steps=TEST_STEPS[test])
-    obs, st = core.reset(jax.random.PRNGKey(seed), params)
+    obs, st = _reset(core)(jax.random.PRNGKey(seed), params)
     if test == "step":
         st = eqx.tree_at(lambda s: s.k, st, jnp.asarray(95, st.k.dtype))
     acts = []
@@ -56,20 +64,32 @@ def _step(core, policy, obs, st, key, params):
     return a, obs, st
 
 
-@pytest.mark.parametrize("mode", ["action", "reference", "gain"])
+@pytest.mark.parametrize("mode", ["action", "reference", "gain", "gain-gate"])
 def test_zero_correction_is_the_smc(env, mode):
     from training import residual as R
     from training.baselines import smc_policy
 
     core, params = env
-    res = R.make(core, params, _mlp(core), mode=mode)
+    n_out = R.N_OUTPUTS[mode]
+    res = R.make(core, params, _mlp(core, n_out=n_out), mode=mode)
     a_res = _rollout(core, params, res)
     a_smc = _rollout(core, params, smc_policy(core, params, name="SMC3"))
     assert np.abs(a_smc).max() > 0.1  # the SMC acts on this episode
     np.testing.assert_array_equal(a_res, a_smc)
     # a nonzero correction changes the actions
-    big = R.make(core, params, _mlp(core, zero=False, sign=-1.0 if mode == "gain" else 1.0), mode=mode)
-    if mode == "gain":
+    big = R.make(core, params, _mlp(core, zero=False, sign=-1.0 if mode.startswith("gain") else 1.0, n_out=n_out),
+                 mode=mode)  # fmt: skip
+    if mode == "gain-gate":
+        # the gain's change shows on the engagement test as for "gain" ...
+        a_eng = _rollout(core, params, smc_policy(core, params, name="SMC3"), n=5, test="engagement")
+        assert np.abs(_rollout(core, params, big, n=5, test="engagement") - a_eng).max() > 1e-3
+        # ... and a gate saturated at -1 (no gain change) switches the SMC off: no command at all
+        z = _mlp(core, n_out=2)
+        off = R.make(core, params, eqx.tree_at(lambda p: p.biases[-1], z, jnp.array([0.0, -20.0])), mode=mode)
+        assert np.abs(_rollout(core, params, off)).max() < 1e-12
+        with pytest.raises(ValueError, match="2 outputs"):
+            R.make(core, params, _mlp(core), mode=mode)
+    elif mode == "gain":
         # a zero reference stays zero: before the step (x_ref = 0) the actions are the SMC's ...
         np.testing.assert_array_equal(_rollout(core, params, big)[:5], a_smc[:5])
         # ... and at 100 % a reference scaled down by the correction exhausts the chamber
@@ -85,20 +105,21 @@ def test_gradients_are_finite_at_ambient_chamber_pressure(env):
     from training import residual as R
 
     core, params = env
-    obs, st = core.reset(jax.random.PRNGKey(3), params)
+    obs, st = _reset(core)(jax.random.PRNGKey(3), params)
     st = eqx.tree_at(lambda s: s.y, st, st.y.at[0].set(1e5).at[1:3].set(0.0))  # rest at p_amb
     st = eqx.tree_at(lambda s: s.meas, st, st.meas.at[1].set(1e5))
     mlp = _mlp(core)
 
     def loss(m):
         pol = R.make(core, params, m, mode="action")
-        o, s = obs, st
-        total = 0.0
-        for k in range(3):
-            a = pol(None, o, s)
-            o, s, r, *_ = core.transition(jax.random.PRNGKey(k), s, a, params)
-            total = total - r
-        return total
+
+        def body(c, k):
+            o, s = c
+            o, s, r, *_ = core.transition(k, s, pol(None, o, s), params)
+            return (o, s), -r
+
+        _, costs = jax.lax.scan(body, (obs, st), jax.random.split(jax.random.PRNGKey(0), 3))  # one step compiled
+        return jnp.sum(costs)
 
     g = jax.grad(loss)(mlp)
     assert all(bool(np.all(np.isfinite(np.asarray(w)))) for w in g.weights + g.biases)
@@ -135,7 +156,7 @@ def test_residual_bptt_run_and_checkpoint(env, tmp_path):
 
     r = train_apg("m2", out_dir=tmp_path, iterations=12, batch=8, horizon=20, episode_steps=40, lr=3e-3, eval_every=6,
                   eval_episodes=4, progress=False, env_kwargs=dict(action="sigma", integrator="rk4"), residual="SMC3",
-                  residual_mode="reference", residual_scale=0.3, w_residual=0.05)  # fmt: skip
+                  residual_mode="reference", residual_scale=0.3, w_residual=0.05, fast_compile=True)  # fmt: skip
     assert r["skipped_updates"] == 0  # no NaN gradient
     # the updates moved the correction away from its exact zero start
     assert float(jnp.abs(r["policy"].mlp.weights[-1]).max()) > 0
@@ -144,7 +165,7 @@ def test_residual_bptt_run_and_checkpoint(env, tmp_path):
     core, params = env
     rebuilt = R.wrap(core, params, mlp, meta)
     trained = r["policy"]
-    obs, st = core.reset(jax.random.PRNGKey(5), params)
+    obs, st = _reset(core)(jax.random.PRNGKey(5), params)
     np.testing.assert_allclose(np.asarray(rebuilt(None, obs, st)), np.asarray(trained(None, obs, st)), rtol=1e-12)
     with pytest.raises(ValueError, match="residual mode"):
         R.make(core, params, mlp, mode="feedforward")

@@ -32,7 +32,7 @@ def test_ppo_smoke_run_writes_csv_log_and_checkpoints(tmp_path):
     from training.policy import load
     from training.ppo import train_ppo
 
-    res = train_ppo("epcjax/ClutchM2-v0", out_dir=tmp_path, total_timesteps=2 * 256, chunk_steps=256, seed=3,
+    res = train_ppo("epcjax/ClutchM2-v0", out_dir=tmp_path, total_timesteps=2 * 256, chunk_steps=256, seed=3, fast_compile=True,
                     env_kwargs=dict(M2_KW, length_jitter=10), eval_episodes=0, hidden=(16, 16), progress=False,
                     num_envs=8, num_steps=32, num_epochs=1, num_minibatches=2)  # fmt: skip
     rows = list(csv.DictReader(open(tmp_path / "log.csv")))
@@ -86,18 +86,18 @@ def test_a_short_bptt_run_beats_a_random_policy(tmp_path):
     from training.policy import load
 
     res = train_apg("m2", out_dir=tmp_path, iterations=APG_IT, batch=8, horizon=50, episode_steps=100, lr=APG_LR,
-                    hidden=(32, 32), eval_every=APG_IT, eval_episodes=8, progress=False)  # fmt: skip
+                    hidden=(32, 32), eval_every=APG_IT, eval_episodes=8, progress=False, fast_compile=True)  # fmt: skip
     core, params = build("m2", episode_steps=100, action="sigma", integrator="rk4")
     pol, _ = load(tmp_path / "best")
     # the checkpoint is the selected policy: it reproduces best_return on train_apg's own eval keys
     sel_keys = jax.random.split(jax.random.PRNGKey(10_000), 8)
-    r_sel = float(np.mean(eval_return(core, params, ObsPolicy(pol), sel_keys)))
+    r_sel = float(np.mean(eval_return(core, params, ObsPolicy(pol), sel_keys, fast_compile=True)))
     assert r_sel == pytest.approx(res["best_return"], rel=1e-9)
     assert res["best_return"] > res["initial_return"], res["log"]
     # held out: fresh keys for the comparison with the random policy
     keys = jax.random.split(jax.random.PRNGKey(20_000), 8)
-    r_rand = float(np.mean(eval_return(core, params, RandomPolicy(), keys)))
-    r_best = float(np.mean(eval_return(core, params, ObsPolicy(pol), keys)))
+    r_rand = float(np.mean(eval_return(core, params, RandomPolicy(), keys, fast_compile=True)))
+    r_best = float(np.mean(eval_return(core, params, ObsPolicy(pol), keys, fast_compile=True)))
     print(f"held out: BPTT {r_best:.2f} vs random {r_rand:.2f}; selection keys: BPTT {r_sel:.2f}, "
           f"initial policy {res['initial_return']:.2f}")  # fmt: skip
     assert r_best > r_rand + 0.2 * abs(r_rand), (r_best, r_rand)
