@@ -8,6 +8,8 @@ from hypothesis import strategies as st
 
 import epcjax
 from epcjax.inputs import DutySchedule, MassFlowSchedule, PiecewiseConstant
+from epcjax.scenarios import N_SWITCH
+from tests.conftest import N_SAVE
 
 
 def test_from_pulses_values_and_right_continuity():
@@ -52,8 +54,10 @@ def test_padding_does_not_change_the_solution(models):
     m2 = models["m2"]
     d = DutySchedule.from_pulses({"sl": [(0.01, 0.05)], "bl": [(0.02, 0.04)]})
     y0 = jnp.asarray([1e5, 0.0, 0.0])
-    a = epcjax.solve(m2, d, y0, 0.08, n_save=81)
-    b = epcjax.solve(m2, d.padded(12), y0, 0.08, n_save=81)
+    # padded to the scenarios' length and saved on the session's grid: b reuses the compilation
+    # of the scenario runs (tests/conftest.py), a (unpadded) compiles its own
+    a = epcjax.solve(m2, d, y0, 0.08, n_save=N_SAVE)
+    b = epcjax.solve(m2, d.padded(N_SWITCH), y0, 0.08, n_save=N_SAVE)
     assert np.allclose(np.asarray(a.y), np.asarray(b.y), rtol=1e-12, atol=1e-12)
 
 

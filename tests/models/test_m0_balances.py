@@ -8,7 +8,8 @@ import pytest
 import epcjax
 from epcjax.scenarios import M0_EXHAUSTED
 from epcjax.solve import evaluate_outputs
-from epcjax.scenarios import get_scenario
+from epcjax.scenarios import N_SWITCH, get_scenario
+from tests.conftest import N_SAVE
 
 
 def test_net_piston_force_vanishes_in_exhausted_state(models):
@@ -40,8 +41,10 @@ def test_closed_adiabatic_chamber_energy_balance(models):
     p0 = 3.4e5
     m_ch = p0 * V0 / (287.14 * 293.0)
     y0 = jnp.asarray([0.0] * 12 + [m_ch, p0, 0.0, 5e-3])
-    tr = epcjax.solve(model, epcjax.DutySchedule.constant([0, 0, 0, 0]), y0, 0.2, n_save=4001,
-                      config=epcjax.SolverConfig(rtol=1e-9, atol=1e-9))  # fmt: skip
+    # the schedule padded and the output grid of the session's scenario runs (tests/conftest.py):
+    # the solve reuses their compilation (tolerances and parameter values are traced)
+    closed = epcjax.DutySchedule.constant([0, 0, 0, 0]).padded(N_SWITCH)
+    tr = epcjax.solve(model, closed, y0, 0.2, n_save=N_SAVE, config=epcjax.SolverConfig(rtol=1e-9, atol=1e-9))
     x, pch, m, v = (np.asarray(tr.state(n)) for n in ("x_pst", "p_ch", "m_ch", "v_pst"))
     assert np.ptp(x) > 1e-3  # the piston really moves
     assert np.allclose(m, m_ch, rtol=1e-12)
