@@ -38,8 +38,9 @@ class ResidualPolicy(eqx.Module):
     * ``"gain"``: the SMC tracks ``x_ref (1 + scale * mlp(obs))``: the same shaping in proportion
       to the reference, so a zero reference stays zero (the piston is let go completely).
     * ``"gain-gate"``: ``"gain"`` with ``mlp(obs)[0]``, and the SMC's action multiplied by a
-      gate ``1 + mlp(obs)[1]`` in [0, 2]: the correction can switch the SMC off (no valve
-      actuation, R7) where holding the valves closed tracks well enough. (On M0 SMC3 spends
+      gate ``1 + mlp(obs)[1]`` in [0, 2] (the env clips the product to [-1, 1]): the correction
+      can switch the SMC off (no valve actuation, R7) where holding the valves closed tracks
+      well enough. (On M0 SMC3 spends
       1,260 of its 1,277 step-test actuations chattering between fill and exhaust while the
       reference is constant and the piston within 0.5 mm of it; measured in docs/rl.md.)
 
