@@ -26,22 +26,14 @@ import numpy as np
 
 import epcjax  # noqa: F401  (float64)
 from _common import machine
+from epcjax.control.indices import actuation_events
 
 TS = 5e-3
 
 
-def actuation_events(on, t_off) -> np.ndarray:
-    """(n_intervals, 4) bool: the valve switches on at the interval's start (the R7 count of
-    `epcjax.control.indices.actuations`, per interval)."""
-    on = np.asarray(on) > 0.5
-    open_end = on & (np.asarray(t_off) >= TS - 1e-12)
-    was_open = np.vstack([np.zeros((1, on.shape[1]), bool), open_end[:-1]])
-    return on & ~was_open
-
-
 def by_phase(logs: dict, band: float) -> dict:
     """Actuations of member 0 of a `training.evaluate.rollout` log, by valve and by phase."""
-    ev = actuation_events(logs["valves_on"][0], logs["t_off"][0])
+    ev = actuation_events(logs["valves_on"][0], logs["t_off"][0], TS)  # R7 per interval
     t = np.asarray(logs["t"][0]) - TS  # interval starts (info["t"] is the end)
     ref = logs["reference"]
     ts, xs, sl = (np.asarray(a)[0] for a in (ref.t_start, ref.x_start, ref.slope))

@@ -9,9 +9,10 @@ import jax
 from epcjax.solve import _CPU_COMPILER_OPTIONS as CPU_OPTIONS  # one table for the package
 
 
-# XLA's backend (LLVM) optimisation off: on the 2-core CPU about half the compile time of a
-# BPTT update or a PPO chunk, at slower steps; for short runs whose time is mostly compilation
-# (``fast_compile=True`` of `training.apg.train_apg` and `training.ppo.train_ppo`, the tests).
+# XLA's backend (LLVM) optimisation off: a shorter compile at slower steps, for short runs whose
+# time is mostly compilation (``fast_compile=True`` of `training.apg.train_apg`,
+# `training.ppo.train_ppo`, the tests). Measured on the shared 2-core CPU (docs/rl.md): the
+# residual BPTT test run's update compiled in 15 and 18 s with it, 28 s without.
 FAST_COMPILE_OPTIONS = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 
 

@@ -77,9 +77,9 @@ def train_apg(model: str = "m2", out_dir=None, iterations: int = 200, batch: int
     ``w_act_smooth * a^2 / (a^2 + act_eps^2)`` per step and action component: a smooth count of
     the intervals with a nonzero command (on M0 nearly every such interval opens a valve: the
     dynamic decomposition's dead band is 1 % of the small valve, ~0.002 in action units), the
-    R7 term that the piecewise-constant env count cannot give a gradient. ``fast_compile`` compiles the update and
-    the evaluation with XLA's backend optimisation off (`envs._jit.FAST_COMPILE_OPTIONS`: about
-    half the compile time, slower updates; for short runs)."""
+    R7 term that the piecewise-constant env count cannot give a gradient. ``fast_compile``
+    compiles the update and the evaluation with XLA's backend optimisation off
+    (`envs._jit.FAST_COMPILE_OPTIONS`: a shorter compile, slower updates; for short runs)."""
     from tqdm.auto import tqdm
 
     from envs.gym_env import build
@@ -104,17 +104,15 @@ def train_apg(model: str = "m2", out_dir=None, iterations: int = 200, batch: int
     core, params = build(model, episode_steps=episode_steps, **kw)
     key = jax.random.PRNGKey(seed)
     key, k_pol, k_env = jax.random.split(key, 3)
-    n_out = core.action_dim
-    if residual is not None:
+    if residual is None:
+        policy = MLPPolicy.init(k_pol, core.obs_dim, core.action_dim, hidden=hidden, squash="tanh")
+    else:
         from . import residual as R
 
-        if residual_mode not in R.MODES:
-            raise ValueError(f"residual mode must be one of {R.MODES}, got {residual_mode!r}")
-        n_out = R.N_OUTPUTS[residual_mode]
-    policy = MLPPolicy.init(k_pol, core.obs_dim, n_out, hidden=hidden, squash="tanh")
-    if residual is not None:
-
-        policy = R.make(core, params, R.zero_output(policy), base=residual, scale=residual_scale, mode=residual_mode,
+        # an unknown mode gets 1 output here and is rejected by R.make
+        n_out = R.N_OUTPUTS.get(residual_mode, 1)
+        mlp = MLPPolicy.init(k_pol, core.obs_dim, n_out, hidden=hidden, squash="tanh")
+        policy = R.make(core, params, R.zero_output(mlp), base=residual, scale=residual_scale, mode=residual_mode,
                         causal=residual_causal, preview_keep=residual_preview_keep)
     # only the MLP's weights and biases are trained (the observation normalisation and the
     # residual's baseline stay fixed)

@@ -40,9 +40,9 @@ class ResidualPolicy(eqx.Module):
     * ``"gain-gate"``: ``"gain"`` with ``mlp(obs)[0]``, and the SMC's action multiplied by a
       gate ``1 + mlp(obs)[1]`` in [0, 2] (the env clips the product to [-1, 1]): the correction
       can switch the SMC off (no valve actuation, R7) where holding the valves closed tracks
-      well enough. (On M0 SMC3 spends
-      1,260 of its 1,277 step-test actuations chattering between fill and exhaust while the
-      reference is constant and the piston within 0.5 mm of it; measured in docs/rl.md.)
+      well enough. (On M0 SMC3 spends 1,260 of its 1,277 step-test actuations chattering
+      between fill and exhaust while the reference is constant and the piston within 0.5 mm of
+      it; measured in docs/rl.md.)
 
     Attributes:
         base: the baseline `training.baselines.SMCPolicy`.
@@ -72,11 +72,9 @@ class ResidualPolicy(eqx.Module):
 
     def __call__(self, key, obs, state):
         c = self.correction(obs)
-        if self.mode == "gain":
-            return self.base(key, obs, state, shift=lambda r: self.scale * r * c[0])
-        if self.mode == "gain-gate":
+        if self.mode in ("gain", "gain-gate"):
             a = self.base(key, obs, state, shift=lambda r: self.scale * r * c[0])
-            return a * (1.0 + c[1])
+            return a if self.mode == "gain" else a * (1.0 + c[1])
         if self.mode == "reference":
             from epcjax.control.base import X100
 

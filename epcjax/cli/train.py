@@ -41,7 +41,7 @@ def register(sub) -> None:
     p.add_argument("--residual-preview-keep", type=int, default=None, metavar="K",
                    help="APG --residual: the correction sees only the first K reference preview samples")
     p.add_argument("--fast-compile", action="store_true",
-                   help="compile with XLA's backend optimisation off: about half the compile time, slower steps (short runs)")
+                   help="compile with XLA's backend optimisation off: a shorter compile, slower steps (short runs)")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
     p.add_argument("--out", default="epcjax-out/train", help="output directory (default epcjax-out/train)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -166,20 +166,26 @@ def spec_pass(indices: Mapping[str, float]) -> dict[str, bool]:
     return {n: bool(np.isfinite(indices[n]) and indices[n] <= SPEC[n] + 1e-12) for n in INDEX_NAMES}
 
 
-def actuations(on, t_off, period: float) -> int:
-    """Valve actuations (R7): switch-on events summed over the valves.
+def actuation_events(on, t_off, period: float) -> np.ndarray:
+    """(n_intervals, 4) bool: the valve is switched on at the interval's start (R7).
 
     Args:
         on: (n_intervals, 4) 1 where the valve is commanded open at the interval's start.
         t_off: (n_intervals, 4) its switch-off time in the interval [s] (``period`` = stays on).
         period: the interval length [s].
     A valve that stays open across an interval boundary is not actuated again; every interval
-    where a closed valve (or one switched off before the boundary) opens counts one.
+    where a closed valve (or one switched off before the boundary) opens is one event.
     """
     on = _np(on) > 0.5
     open_at_end = on & (_np(t_off) >= period - 1e-12)
     was_open = np.vstack([np.zeros((1, on.shape[1]), bool), open_at_end[:-1]])
-    return int(np.sum(on & ~was_open))
+    return on & ~was_open
+
+
+def actuations(on, t_off, period: float) -> int:
+    """Valve actuations (R7): the switch-on events of `actuation_events` summed over the
+    intervals and the valves."""
+    return int(np.sum(actuation_events(on, t_off, period)))
 
 
 def air_mass(mass_in) -> float:

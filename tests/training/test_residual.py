@@ -80,7 +80,7 @@ def test_zero_correction_is_the_smc(env, mode):
     big = R.make(core, params, _mlp(core, zero=False, sign=-1.0 if mode.startswith("gain") else 1.0, n_out=n_out),
                  mode=mode)  # fmt: skip
     if mode == "gain-gate":
-        # the gain's change shows on the engagement test as for "gain" ...
+        # a nonzero correction (gain and gate) changes the actions on the engagement test ...
         a_eng = _rollout(core, params, smc_policy(core, params, name="SMC3"), n=5, test="engagement")
         assert np.abs(_rollout(core, params, big, n=5, test="engagement") - a_eng).max() > 1e-3
         # ... and a gate saturated at -1 (no gain change) switches the SMC off: no command at all
