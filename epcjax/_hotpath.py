@@ -114,6 +114,8 @@ def time_independent(model, inputs: Input) -> bool:
     from .inputs import MaxMassFlow
     from .models import M0, M1, M2
 
+    if _meter_like(model) is not None:  # the meters' rates depend on t only as the plant's do
+        return time_independent(model.inner, inputs)
     if type(model) not in (M0, M1, M2):
         return False
     if type(inputs) is IdealValveFlow:
@@ -180,10 +182,46 @@ def check_fixed_steps(model, fixed_steps: int) -> None:
         )
 
 
+def _meter_like(model) -> str | None:
+    """For a plant with appended meter states (`epcjax.control.loop.Metered`, duck-typed so that
+    this module does not import the control package): the inner state whose row of df/dz the
+    meters' rows are contained in (their rates are valve flows, like d m_ch/dt); else ``None``."""
+    like = getattr(model, "meter_rows_like", None)
+    return like if isinstance(like, str) and hasattr(model, "inner") else None
+
+
+def _with_meters(inner: "Sparsity | None", n_inner: int, like: int, n_meters: int):
+    """The pattern of an inner plant plus ``n_meters`` appended states whose rates depend on the
+    inner states as row ``like`` does and on nothing appended (dense inner: every column).
+
+    No rate depends on a meter, so the meter columns are zero and take colour 0; each meter row is
+    a copy of row ``like``, which a valid colouring of the inner pattern already separates: the
+    colouring stays valid and the colour count (the FD Jacobian's evaluations) that of the inner
+    plant. Measured on the M0 env (5 ms random-duty steps, one lane): 21 + 1 evaluations for the
+    Jacobian and df/dt per step before, 9 after (docs/performance.md, "The env's plant step").
+    """
+    from ._rosenbrock import Sparsity
+
+    if inner is None:
+        inner = Sparsity(np.ones((n_inner, n_inner), dtype=bool), np.arange(n_inner))
+    n = n_inner + n_meters
+    P = np.zeros((n, n), dtype=bool)
+    P[:n_inner, :n_inner] = inner.pattern
+    P[n_inner:, :n_inner] = inner.pattern[like]
+    color = np.concatenate([inner.color, np.zeros(n_meters, dtype=inner.color.dtype)])
+    return Sparsity(P, color)
+
+
 def jacobian_sparsity(model):
-    """The known `Sparsity` of ``model``'s Jacobian (M0), or ``None`` (dense)."""
+    """The known `Sparsity` of ``model``'s Jacobian (M0; a metered M0 or M1), or ``None`` (dense)."""
     from .models import M0
 
     if type(model) is M0:
         return _m0_sparsity()
+    like = _meter_like(model)
+    if like is not None:
+        inner = model.inner
+        n_inner = len(inner.state_names)
+        return _with_meters(jacobian_sparsity(inner), n_inner, inner.state_names.index(like),
+                            len(model.state_names) - n_inner)  # fmt: skip
     return None

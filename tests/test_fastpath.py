@@ -60,28 +60,77 @@ def test_held_input_is_the_schedule():
     assert np.array_equal(np.asarray(flow[:, 0]), np.asarray(flow[:, 1]))
 
 
-def test_m0_jacobian_structure():
-    """The hard-coded M0 pattern contains every nonzero of jacfwd at states across the bands,
-    and its colouring is valid (columns of one colour touch disjoint rows)."""
+def _m0_states(n: int = 128, seed: int = 0):
+    """M0 states across the smoothing bands (valves at the seat, mid-stroke and past the stop,
+    currents zero and not, piston in the friction band and at both stroke limits) and duties."""
     m0 = epcjax.make_model("m0")
-    sp = _hotpath.jacobian_sparsity(m0)
-    for c in range(sp.n_colors):
-        assert np.all(sp.pattern[:, sp.color == c].sum(axis=1) <= 1)
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(seed)
     scale = np.asarray(m0.state_scale)
-    Y = scale * rng.normal(size=(128, 16))
-    Y[:, 2:12:3] = np.where(rng.uniform(size=(128, 4)) > 0.5, rng.uniform(-2e-6, 2e-6, (128, 4)),
-                            rng.uniform(-2e-4, 1.2e-3, (128, 4)))  # fmt: skip
-    Y[:, 0:12:3] = np.abs(Y[:, 0:12:3]) * (rng.uniform(size=(128, 4)) > 0.2)  # currents >= 0, some 0
+    Y = scale * rng.normal(size=(n, 16))
+    Y[:, 2:12:3] = np.where(rng.uniform(size=(n, 4)) > 0.5, rng.uniform(-2e-6, 2e-6, (n, 4)),
+                            rng.uniform(-2e-4, 1.2e-3, (n, 4)))  # fmt: skip
+    Y[:, 0:12:3] = np.abs(Y[:, 0:12:3]) * (rng.uniform(size=(n, 4)) > 0.2)  # currents >= 0, some 0
     Y[:, 12] = np.abs(Y[:, 12]) + 1e-4
     Y[:, 13] = 1e5 + 4 * np.abs(Y[:, 13])
     Y[::3, 14] = rng.uniform(-1e-4, 1e-4, Y[::3].shape[0])  # inside the friction band
-    Y[:, 15] = rng.uniform(-2e-3, 0.026, 128)  # both piston stroke limits, positive volume
-    MD = rng.integers(0, 2, (128, 4)).astype(float)
+    Y[:, 15] = rng.uniform(-2e-3, 0.026, n)  # both piston stroke limits, positive volume
+    MD = rng.integers(0, 2, (n, 4)).astype(float)
+    return m0, Y, MD
+
+
+def _assert_valid_colouring(sp):
+    for c in range(sp.n_colors):
+        assert np.all(sp.pattern[:, sp.color == c].sum(axis=1) <= 1), f"colour {c} shares a row"
+
+
+def test_m0_jacobian_structure():
+    """The hard-coded M0 pattern contains every nonzero of jacfwd at states across the bands,
+    and its colouring is valid (columns of one colour touch disjoint rows)."""
+    m0, Y, MD = _m0_states()
+    sp = _hotpath.jacobian_sparsity(m0)
+    _assert_valid_colouring(sp)
     J = _jit(jax.vmap(jax.jacfwd(lambda y, md: m0.vector_field(0.0, y, md))))(jnp.asarray(Y), jnp.asarray(MD))
     outside = np.any(np.asarray(J) != 0, axis=0) & ~sp.pattern
     assert np.all(np.isfinite(np.asarray(J)))
     assert not outside.any(), [(m0.state_names[r], m0.state_names[c]) for r, c in np.argwhere(outside)]
+
+
+@pytest.mark.parametrize("model", ["m0", "m1"])
+def test_metered_plant_jacobian_structure(model):
+    """The env's plant (`Metered`: four valve-mass meters appended) gets the inner plant's
+    pattern plus the meter rows, with as many colours as the inner plant (the meter columns are
+    zero): the pattern contains every nonzero of jacfwd, the colouring is valid, the coloured
+    finite-difference Jacobian equals the dense one, and the meters keep the plant autonomous."""
+    from epcjax._rosenbrock import _fd_jacobian
+    from epcjax.control.loop import Metered
+    from epcjax.inputs import DutySchedule
+
+    m0, Y, MD = _m0_states(64, seed=1)
+    inner = m0 if model == "m0" else epcjax.make_model("m1")
+    if model == "m1":  # M1's states (p_ch, v_pst, x_pst) from M0's samples
+        Y = Y[:, [13, 14, 15]]
+    met = Metered(inner)
+    n_in = len(inner.state_names)
+    Y = np.concatenate([Y, 1e-4 * np.random.default_rng(2).uniform(size=(Y.shape[0], 4))], axis=1)
+    sp = _hotpath.jacobian_sparsity(met)
+    inner_sp = _hotpath.jacobian_sparsity(inner)
+    assert sp.pattern.shape == (n_in + 4, n_in + 4)
+    assert sp.n_colors == (inner_sp.n_colors if inner_sp is not None else n_in)
+    _assert_valid_colouring(sp)
+    assert _hotpath.time_independent(met, DutySchedule.constant(jnp.zeros(4)))
+
+    def jacs(y, md):
+        f = lambda t, z: met.vector_field(t, z, md)  # noqa: E731
+        return jax.jacfwd(lambda z: f(0.0, z))(y), _fd_jacobian(f, 0.0, y, sp)[1], _fd_jacobian(f, 0.0, y, None)[1]
+
+    J, J_col, J_dense = (np.asarray(a) for a in _jit(jax.vmap(jacs))(jnp.asarray(Y), jnp.asarray(MD)))
+    assert np.all(np.isfinite(J))
+    outside = np.any(J != 0, axis=0) & ~sp.pattern
+    assert not outside.any(), [(met.state_names[r], met.state_names[c]) for r, c in np.argwhere(outside)]
+    assert np.any(J[:, n_in:, :n_in] != 0)  # the meters do see the plant (the test can fail)
+    # equal up to the rounding of the forward differences (~sqrt(eps) of each row's scale)
+    row_scale = np.abs(J_dense).max(axis=2, keepdims=True)
+    assert np.all(np.abs(J_col - J_dense) <= 1e-6 * np.abs(J_dense) + 1e-9 * row_scale)
 
 
 class _Linear(PlantModel):

@@ -68,6 +68,13 @@ class Metered(eqx.Module):
     inner: PlantModel
 
     @property
+    def meter_rows_like(self) -> str:
+        """For the solver's hot path (`epcjax._hotpath.jacobian_sparsity`): the inner state whose
+        row of df/dz contains each meter's row. A meter's rate is a valve flow and depends on the
+        plant states as the chamber's mass balance does (M0: d m_ch/dt; M1/M2: d p_ch/dt)."""
+        return "m_ch" if "m_ch" in self.inner.state_names else "p_ch"
+
+    @property
     def n_states(self) -> int:
         return len(self.state_names)
 
