@@ -56,12 +56,35 @@ def env_config(model: str) -> dict:
     raise ValueError(f"the gradient path trains on 'm2' or 'm1' (smooth plants), got {model!r}")
 
 
+# The band of Section 5.6 (+/-5 % of X100; the cost starts at 4 % to keep a margin) and the time
+# after a jump of the reference before the band is required (T1..T6 <= 0.10..0.40 s; SMC3 settles
+# in 0.07-0.23 s on M0).
+BAND = 0.04
+BAND_SETTLE = 0.3
+# a change of the reference by more than this (fraction of X100) within band_settle is a jump (the
+# test ramps change 20 % in 2 s, i.e. 3 % in 0.3 s; the jumps 20-100 %)
+_JUMP = 0.1
+
+
+def band_cost(ref, t, x_pst, band: float = BAND, settle: float = BAND_SETTLE):
+    """``max(|x_ref(t) - x_pst|/X100 - band, 0)^2`` where the reference ``ref`` has moved by less
+    than 10 % of X100 over ``[t - settle, t]`` (no recent jump), else 0 [-]."""
+    from epcjax.control.base import X100
+
+    r_now = ref.value(t)
+    settled = jnp.abs(r_now - ref.value(jnp.maximum(t - settle, 0.0))) < _JUMP * X100
+    settled = settled & (t >= settle)
+    e = jnp.abs(r_now - x_pst) / X100
+    return jnp.where(settled, jnp.maximum(e - band, 0.0) ** 2, 0.0)
+
+
 def train_apg(model: str = "m2", out_dir=None, iterations: int = 200, batch: int = 32, horizon: int = 50,
               episode_steps: int = 300, lr: float = 1e-3, clip: float = 1.0, w_du: float = 0.5, hidden=(64, 64),
               seed: int = 0, eval_every: int = 20, eval_episodes: int = 8, progress: bool = True,
               env_kwargs: dict | None = None, residual: str | None = None, residual_scale: float = 0.5,
               residual_mode: str = "action", w_residual: float = 0.0, residual_causal: bool = False,
               residual_preview_keep: int | None = None, w_act_smooth: float = 0.0, act_eps: float = 0.01,
+              w_band: float = 0.0, band: float = BAND, band_settle: float = BAND_SETTLE,
               fast_compile: bool = False) -> dict:  # fmt: skip
     """Train by BPTT; returns ``{"policy", "log", "wall_s", "compile_s", ...}`` and, with
     ``out_dir``, writes ``log.csv``, ``checkpoint/``, ``best/`` and ``train.json``.
@@ -77,7 +100,11 @@ def train_apg(model: str = "m2", out_dir=None, iterations: int = 200, batch: int
     ``w_act_smooth * a^2 / (a^2 + act_eps^2)`` per step and action component: a smooth count of
     the intervals with a nonzero command (on M0 nearly every such interval opens a valve: the
     dynamic decomposition's dead band is 1 % of the small valve, ~0.002 in action units), the
-    R7 term that the piecewise-constant env count cannot give a gradient. ``fast_compile``
+    R7 term that the piecewise-constant env count cannot give a gradient. ``w_band`` adds
+    ``w_band * max(|e| - band, 0)^2`` per step (e = (x_ref - x_pst)/X100) wherever the reference
+    has not jumped within the last ``band_settle`` seconds (`band_cost`): the +/-5 % band that
+    Section 5.6's T_k and the step times require the piston to enter and keep, which the
+    |e| reward alone trades for anticipating the next jump. ``fast_compile``
     compiles the update and the evaluation with XLA's backend optimisation off
     (`envs._jit.FAST_COMPILE_OPTIONS`: a shorter compile, slower updates; for short runs)."""
     from tqdm.auto import tqdm
@@ -98,6 +125,9 @@ def train_apg(model: str = "m2", out_dir=None, iterations: int = 200, batch: int
     _check_real("w_residual", w_residual, positive=False)
     _check_real("w_act_smooth", w_act_smooth, positive=False)
     _check_real("act_eps", act_eps, positive=True)
+    _check_real("w_band", w_band, positive=False)
+    _check_real("band", band, positive=True)
+    _check_real("band_settle", band_settle, positive=True)
     if episode_steps % horizon:
         raise ValueError(f"episode_steps ({episode_steps}) must be a multiple of horizon ({horizon})")
     kw = env_config(model) if env_kwargs is None else dict(env_kwargs)
@@ -142,6 +172,9 @@ def train_apg(model: str = "m2", out_dir=None, iterations: int = 200, batch: int
                 cost = cost + w_act_smooth * jnp.sum(a**2 / (a**2 + act_eps**2), axis=-1)
             if residual is not None and w_residual > 0:
                 cost = cost + w_residual * jnp.sum(jax.vmap(pol.correction)(st.obs) ** 2, axis=-1)
+            if w_band > 0:
+                cost = cost + w_band * jax.vmap(band_cost, in_axes=(0, 0, 0, None, None))(
+                    st.ref, info["t"], info["x_pst"], band, band_settle)
             return (st2, a), cost
 
         (st_f, a_f), costs = jax.lax.scan(body, (states, a_prev), jax.random.split(key, horizon))
@@ -177,7 +210,8 @@ def train_apg(model: str = "m2", out_dir=None, iterations: int = 200, batch: int
         out.mkdir(parents=True, exist_ok=True)
     meta = {"algo": "apg", "model": model, "env_id": f"epcjax/Clutch{model.upper()}-v0", "env_kwargs": {k: (v if isinstance(v, (int, float, str, bool)) else repr(v)) for k, v in kw.items()},
             "iterations": iterations, "batch": batch, "horizon": horizon, "episode_steps": episode_steps, "lr": lr,
-            "clip": clip, "w_du": w_du, "w_act_smooth": w_act_smooth, "act_eps": act_eps, "hidden": list(hidden),
+            "clip": clip, "w_du": w_du, "w_act_smooth": w_act_smooth, "act_eps": act_eps, "w_band": w_band,
+            "band": band, "band_settle": band_settle, "hidden": list(hidden),
             "seed": seed, "fast_compile": bool(fast_compile)}  # fmt: skip
     if residual is not None:
         meta.update(residual=residual, residual_scale=float(residual_scale), residual_mode=residual_mode,

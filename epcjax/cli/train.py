@@ -33,6 +33,9 @@ def register(sub) -> None:
                         "the reference (gain), or scale it and gate the SMC's action (gain-gate)")
     p.add_argument("--w-act-smooth", type=float, default=0.0,
                    help="APG: cost weight of a smooth count of intervals with a nonzero command, a^2/(a^2+eps^2) (default 0)")
+    p.add_argument("--w-band", type=float, default=0.0,
+                   help="APG: weight of max(|e| - 4 %%, 0)^2 per step once the reference has not jumped for 0.3 s "
+                        "(the Section 5.6 +/-5 %% band; default 0)")
     p.add_argument("--act-eps", type=float, default=0.01, help="APG --w-act-smooth: its eps in action units (default 0.01)")
     p.add_argument("--w-residual", type=float, default=0.0,
                    help="APG --residual: cost weight of the squared correction per step (default 0)")
@@ -82,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
                         residual=args.residual, residual_scale=args.residual_scale,
                         residual_mode=args.residual_mode, w_residual=args.w_residual,
                         residual_causal=args.residual_causal, residual_preview_keep=args.residual_preview_keep,
-                        w_act_smooth=args.w_act_smooth, act_eps=args.act_eps, fast_compile=args.fast_compile)  # fmt: skip
+                        w_act_smooth=args.w_act_smooth, act_eps=args.act_eps, w_band=args.w_band, fast_compile=args.fast_compile)  # fmt: skip
     from training.plots import learning_curve
 
     png = learning_curve(res["log"], out / "learning_curve.png", title=f"{args.algo.upper()} on {args.env}")

@@ -136,6 +136,9 @@ def test_policy_checkpoint_round_trip(tmp_path):
         (dict(clip=0.0), r"clip must be a finite number > 0"),
         (dict(w_du=-0.1), r"w_du must be a finite number >= 0"),
         (dict(episode_steps=100, horizon=30), r"episode_steps \(100\) must be a multiple of horizon \(30\)"),
+        (dict(w_band=-1.0), r"w_band must be a finite number >= 0, got -1.0"),
+        (dict(band=0.0), r"band must be a finite number > 0, got 0.0"),
+        (dict(band_settle=float("inf")), r"band_settle must be a finite number > 0"),
     ],
 )
 def test_train_apg_rejects_bad_arguments_before_compiling(kw, match):
@@ -163,3 +166,22 @@ def test_train_ppo_rejects_bad_arguments_before_compiling(kw, match):
 
     with pytest.raises(ValueError, match=match):
         train_ppo("epcjax/ClutchM2-v0", progress=False, **kw)
+
+
+def test_band_cost_is_the_settled_band_excess():
+    """`training.apg.band_cost` on the step test (jumps at 0.5, 2.5, 4.5, 6.5 s): zero inside the
+    band, zero within the settling time after a jump whatever the error, the squared excess
+    over the band elsewhere (before a jump too: anticipating it costs), growing with the error."""
+    from epcjax.control.base import X100
+    from epcjax.control.sequences import step_test
+    from training.apg import BAND, BAND_SETTLE, band_cost
+
+    ref = step_test()
+    cost = jax.jit(jax.vmap(band_cost, in_axes=(None, 0, 0)))
+    t = jnp.array([0.45, 0.45, 0.45, 0.5 + 0.5 * BAND_SETTLE, 0.5 + 1.1 * BAND_SETTLE, 2.49, 2.49])
+    x = X100 * jnp.array([0.03, 0.06, 0.20, 0.0, 0.90, 1.0, 0.80])
+    c = np.asarray(cost(ref, t, x))
+    expect = [0.0, (0.06 - BAND) ** 2, (0.20 - BAND) ** 2, 0.0, (0.10 - BAND) ** 2, 0.0, (0.20 - BAND) ** 2]
+    np.testing.assert_allclose(c, expect, rtol=1e-9, atol=1e-15)
+    # the first settle seconds of an episode are exempt (the piston starts from rest anywhere)
+    assert float(band_cost(ref, 0.5 * BAND_SETTLE, 0.5 * X100)) == 0.0
