@@ -40,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from .policy import MLPPolicy, save
+from .policy import MLPPolicy, partition_weights, save
 
 
 def env_config(model: str) -> dict:
@@ -147,11 +147,7 @@ def train_apg(model: str = "m2", out_dir=None, iterations: int = 200, batch: int
     # only the MLP's weights and biases are trained (the observation normalisation and the
     # residual's baseline stay fixed)
     mlp_of = (lambda p: p.mlp) if residual is not None else (lambda p: p)  # noqa: E731
-    filt = jax.tree_util.tree_map(lambda _: False, policy)
-    filt = eqx.tree_at(lambda p: (mlp_of(p).weights, mlp_of(p).biases), filt,
-                       (jax.tree_util.tree_map(lambda _: True, mlp_of(policy).weights),
-                        jax.tree_util.tree_map(lambda _: True, mlp_of(policy).biases)))  # fmt: skip
-    train_p, static_p = eqx.partition(policy, filt)
+    train_p, static_p = partition_weights(policy, mlp_of)
 
     def act(pol, obs, state):
         return pol(None, obs, state) if residual is not None else pol(obs)

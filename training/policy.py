@@ -110,6 +110,18 @@ def from_rejax_ppo(algo, train_state) -> MLPPolicy:
     return MLPPolicy(Ws, bs, mean, std, act_name, "clip", low, high)
 
 
+def partition_weights(policy, mlp_of=lambda p: p):
+    """``(trainable, static)`` halves of ``policy`` (`equinox.partition`): only the weights and
+    biases of the `MLPPolicy` that ``mlp_of(policy)`` returns train (its observation
+    normalisation and, for a residual policy, the baseline stay fixed)."""
+    filt = jax.tree_util.tree_map(lambda _: False, policy)
+    mlp = mlp_of(policy)
+    filt = eqx.tree_at(lambda p: (mlp_of(p).weights, mlp_of(p).biases), filt,
+                       (jax.tree_util.tree_map(lambda _: True, mlp.weights),
+                        jax.tree_util.tree_map(lambda _: True, mlp.biases)))  # fmt: skip
+    return eqx.partition(policy, filt)
+
+
 def save(policy: MLPPolicy, path, meta: dict[str, Any]) -> Path:
     """Write ``path/policy.npz`` and ``path/policy.json``; returns the directory."""
     d = Path(path)
