@@ -197,8 +197,8 @@ def _with_meters(inner: "Sparsity | None", n_inner: int, like: int, n_meters: in
     No rate depends on a meter, so the meter columns are zero and take colour 0; each meter row is
     a copy of row ``like``, which a valid colouring of the inner pattern already separates: the
     colouring stays valid and the colour count (the FD Jacobian's evaluations) that of the inner
-    plant. Measured on the M0 env (5 ms random-duty steps, one lane): 21 + 1 evaluations for the
-    Jacobian and df/dt per step before, 9 after (docs/performance.md, "The env's plant step").
+    plant: on the metered M0 of the env 9 evaluations per FD Jacobian instead of 21, and no df/dt
+    (docs/performance.md, "The env's plant step", for what it changes in time).
     """
     from ._rosenbrock import Sparsity
 

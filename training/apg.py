@@ -68,7 +68,8 @@ _JUMP = 0.1
 
 def band_cost(ref, t, x_pst, band: float = BAND, settle: float = BAND_SETTLE):
     """``max(|x_ref(t) - x_pst|/X100 - band, 0)^2`` where the reference ``ref`` has moved by less
-    than 10 % of X100 over ``[t - settle, t]`` (no recent jump), else 0 [-]."""
+    than 10 % of X100 over ``[t - settle, t]`` (no recent jump) and ``t >= settle`` (an episode
+    starts from rest anywhere), else 0 [-]."""
     from epcjax.control.base import X100
 
     r_now = ref.value(t)
