@@ -35,11 +35,8 @@ def by_phase(logs: dict, band: float) -> dict:
     """Actuations of member 0 of a `training.evaluate.rollout` log, by valve and by phase."""
     ev = actuation_events(logs["valves_on"][0], logs["t_off"][0], TS)  # R7 per interval
     t = np.asarray(logs["t"][0]) - TS  # interval starts (info["t"] is the end)
-    ref = logs["reference"]
-    ts, xs, sl = (np.asarray(a)[0] for a in (ref.t_start, ref.x_start, ref.slope))
-    i = np.clip(np.searchsorted(ts, t + 1e-9, side="right") - 1, 0, ts.size - 1)
-    x_ref = xs[i] + sl[i] * (t - ts[i])
-    ramp = sl[i] != 0
+    sample = jax.tree_util.tree_map(lambda a: a[0], logs["reference"])(t)  # the `Reference` at t
+    x_ref, ramp = np.asarray(sample.r), np.asarray(sample.r1) != 0
     hold = ~ramp & (np.abs(x_ref - np.asarray(logs["x_pst"][0])) < band)
     n = ev.sum(axis=1)
     out = {"total": int(ev.sum()), "per_valve": dict(zip(("sl", "bl", "se", "be"), map(int, ev.sum(axis=0)))),

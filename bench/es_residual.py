@@ -14,8 +14,8 @@ the search distribution is evaluated every 5 generations on 16 fixed episodes an
 kept. The policy is `training.residual` in mode ``--mode`` (default gain-gate) with a 16x16 MLP
 (a few hundred weights: ES scales badly with the dimension). Writes ``es.json`` (log),
 ``best/`` (a checkpoint `epcjax evaluate` and `benchmark-policies --extra` read) and
-``best/eval/`` (the M0 evaluation). Wall time on the shared 2-core CPU: ~11 s per generation
-at population 32 and 8 episodes, ~90 s for the M0 evaluation.
+``best/eval/`` (the M0 evaluation). Wall time on the shared 2-core CPU: 805 s for the recorded
+60 generations at population 32 and 8 episodes (11-17 s each), ~90 s for the M0 evaluation.
 """
 
 from __future__ import annotations
@@ -35,6 +35,7 @@ import optax
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import epcjax  # noqa: E402,F401  (float64)
 from envs.gym_env import build  # noqa: E402
+from training import evaluate  # noqa: E402
 from training import residual as R  # noqa: E402
 from training.policy import MLPPolicy, partition_weights, save  # noqa: E402
 
@@ -64,18 +65,7 @@ def main(argv=None) -> int:
     tp0, static = partition_weights(policy, lambda p: p.mlp)
 
     def episode_return(tp, key):
-        pol = eqx.combine(tp, static)
-        k0, k1 = jax.random.split(key)
-        obs, state = core.reset(k0, params)
-
-        def body(c, k):
-            obs, state, ret = c
-            ka, ks = jax.random.split(k)
-            obs, state, r, *_ = core.transition(ks, state, pol(ka, obs, state), params)
-            return (obs, state, ret + r), None
-
-        (_, _, ret), _ = jax.lax.scan(body, (obs, state, jnp.zeros(())), jax.random.split(k1, N_STEPS))
-        return ret
+        return evaluate.episode_return(core, params, eqx.combine(tp, static), key, N_STEPS)
 
     returns = jax.jit(lambda tp, keys: jax.vmap(lambda k: episode_return(tp, k))(keys))
     fitness = jax.jit(lambda X, keys: jax.vmap(lambda tp: jnp.mean(returns(tp, keys)))(X))

@@ -110,12 +110,10 @@ def as_loop_result(logs: dict, core: ClutchCore, member: int | None = None) -> S
     t_iv = g(logs["t"]) - TS  # info["t"] is the interval's end
     n_sub = g(logs["x_fine"]).shape[-1]
     t_f = (t_iv[:, None] + TS * np.arange(n_sub)[None, :] / n_sub).reshape(-1)
-    ref = logs["reference"]
-    ts, xs, sl = (np.asarray(ref.t_start), np.asarray(ref.x_start), np.asarray(ref.slope))
-    if member is not None and ts.ndim > 1:
-        ts, xs, sl = ts[member], xs[member], sl[member]
-    i = np.clip(np.searchsorted(ts, t_f + 1e-9, side="right") - 1, 0, ts.shape[-1] - 1)
-    x_ref = xs[i] + sl[i] * (t_f - ts[i])
+    ref = logs["reference"]  # a `Reference` with numpy leaves
+    if member is not None and np.ndim(ref.t_start) > 1:
+        ref = jax.tree_util.tree_map(lambda a: a[member], ref)
+    x_ref = np.asarray(ref.value(t_f))
     air = np.concatenate([[0.0], np.cumsum(g(logs["air_kg"]))])
     cols = {"t": t_f, "x_ref": x_ref, "x_pst": g(logs["x_fine"]).reshape(-1), "mass_sl": air, "mass_bl": np.zeros_like(air)}
     iv = {"t": t_iv, "on": g(logs["valves_on"]), "t_off": g(logs["t_off"]), "result_code": g(logs["failure"]).astype(int),
@@ -180,6 +178,23 @@ class ObsPolicy(eqx.Module):
         return self.pol(obs)
 
 
+def episode_return(core: ClutchCore, params: EnvParams, policy, key, n_steps: int):
+    """Undiscounted return of ``policy(key, obs, state)`` over ``n_steps`` transitions from
+    ``reset(key)`` (pure, no auto-reset: jits, vmaps and differentiates; `eval_return` and
+    bench/es_residual.py's fitness)."""
+    k0, k1 = jax.random.split(key)
+    obs, state = core.reset(k0, params)
+
+    def body(c, k):
+        obs, state, ret = c
+        ka, ks = jax.random.split(k)
+        obs, state, r, *_ = core.transition(ks, state, policy(ka, obs, state), params)
+        return (obs, state, ret + r), None
+
+    (_, _, ret), _ = jax.lax.scan(body, (obs, state, jnp.zeros(())), jax.random.split(k1, n_steps))
+    return ret
+
+
 def eval_return(core: ClutchCore, params: EnvParams, policy, keys, n_steps: int | None = None,
                 fast_compile: bool = False) -> np.ndarray:  # fmt: skip
     """Undiscounted return of ``policy(key, obs, state)`` (an `equinox.Module`: its weights are
@@ -193,21 +208,7 @@ def eval_return(core: ClutchCore, params: EnvParams, policy, keys, n_steps: int 
     if ck not in _RET_CACHE:
 
         def run(policy, keys, params):
-            def one(key):
-                k0, k1 = jax.random.split(key)
-                obs, state = core.reset(k0, params)
-
-                def body(c, k):
-                    obs, state, ret = c
-                    ka, ks = jax.random.split(k)
-                    a = policy(ka, obs, state)
-                    obs, state, r, *_ = core.transition(ks, state, a, params)
-                    return (obs, state, ret + r), None
-
-                (_, _, ret), _ = jax.lax.scan(body, (obs, state, jnp.zeros(())), jax.random.split(k1, n))
-                return ret
-
-            return jax.vmap(one)(keys)
+            return jax.vmap(lambda k: episode_return(core, params, policy, k, n))(keys)
 
         _RET_CACHE[ck] = jit(run, fast_compile=fast_compile)
     return np.asarray(_RET_CACHE[ck](policy, jnp.asarray(keys), params))
