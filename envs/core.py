@@ -33,7 +33,13 @@ Actions (``ClutchCore.action``):
   which the dynamic decomposition of the controller issue (`DynamicDecomposition`, Section
   5.4.2: PWM on-times from the valve characteristics (5.22); the packaged M0 measurement on M0,
   the ideal characteristic on M1) turns into valve commands: the agent is then the position
-  controller of Fig. 5.1 and SMC3 drives the env through exactly this path.
+  controller of Fig. 5.1 and SMC3 drives the env through exactly this path. With
+  ``EnvParams.pulse_fraction = f > 0`` the demand first passes a sigma-delta modulator
+  (`epcjax.control.massflow.accumulate_pulses`, not in the thesis): the demanded mass
+  accumulates in ``state.flow_debt`` [kg] and a pulse is commanded only once it exceeds
+  ``f Ts max(sigma_max, |sigma_min|)``, then for the whole accumulated mass (fewer valve
+  actuations for small and alternating demands; ``f = 0``, the default, is the plain path).
+  ``state.prev_action`` (and so the observation) holds the modulated action, the one applied.
 * ``"signed"`` (M1, M0, an extra): a in [-1, 1], the fraction of the full flow area of one
   direction (load for a > 0, exhaust for a < 0), small valve first: the small valve's duty
   covers |a| up to its share A_s/(A_s + A_b), the big valve the rest (the order of the dynamic
@@ -147,6 +153,8 @@ class EnvParams(eqx.Module):
         x0_jitter: random offset of the initial rest stroke in the random family [m].
         length_jitter: the random family's episodes last max_steps - U{0..length_jitter}
             intervals (decorrelates the resets of a vectorised batch) [-].
+        pulse_fraction: ``"flow"`` action only: the sigma-delta modulator's pulse threshold as a
+            fraction of the larger flow limit's mass per interval, in [0, 1]; 0 = off [-].
     """
 
     plant: Params
@@ -165,6 +173,7 @@ class EnvParams(eqx.Module):
     rel_box: Float[Array, "3 2"] = _leaf(((0.8, 1.2), (0.9, 1.1), (0.7, 1.3)))
     x0_jitter: Float[Array, ""] = _leaf(0.0)
     length_jitter: Int[Array, ""] = _ileaf(0)
+    pulse_fraction: Float[Array, ""] = _leaf(0.0)
 
     def __check_init__(self):
         self.validate()
@@ -183,10 +192,11 @@ class EnvParams(eqx.Module):
             if not np.all(np.isfinite(v) & (v >= 0)):
                 unit = " m" if name == "x0_jitter" else ""
                 raise ValueError(f"EnvParams.{name} must be finite and >= 0{unit}, got {v}")
-        if concrete("randomize"):
-            r = np.asarray(self.randomize)
-            if not np.all((r >= 0) & (r <= 1)):
-                raise ValueError(f"EnvParams.randomize must lie in [0, 1], got {r}")
+        for name in ("randomize", "pulse_fraction"):
+            if concrete(name):
+                r = np.asarray(getattr(self, name))
+                if not np.all((r >= 0) & (r <= 1)):
+                    raise ValueError(f"EnvParams.{name} must lie in [0, 1], got {r}")
         if concrete("max_steps") and not np.all(np.asarray(self.max_steps) >= 1):
             raise ValueError(f"EnvParams.max_steps must be >= 1, got {np.asarray(self.max_steps)}")
         if concrete("ref_mode") and not np.all(np.isin(np.asarray(self.ref_mode), list(REF_MODES.values()))):
@@ -247,6 +257,8 @@ class EnvState(eqx.Module):
         obs: the current observation.
         meas: the current measurement [x_pst m, p_ch Pa, p_sup Pa, U_sup V] (float64).
         horizon: this episode's length in intervals (max_steps minus the length jitter).
+        flow_debt: the sigma-delta modulator's demanded but not yet commanded mass [kg]
+            (``"flow"`` action with ``pulse_fraction > 0``; else 0).
     """
 
     k: Int[Array, ""]
@@ -265,6 +277,7 @@ class EnvState(eqx.Module):
     obs: Float[Array, " o"]
     meas: Float[Array, "4"]
     horizon: Int[Array, ""]
+    flow_debt: Float[Array, ""]
 
 
 class ClutchCore(eqx.Module):
@@ -417,7 +430,7 @@ class ClutchCore(eqx.Module):
             prev_action=jnp.zeros(self._prev_dim), on=z4, t_off=z4, ret=_f(0.0),
             n_act=jnp.asarray(0, jnp.int32), air=_f(0.0), n_ic1=jnp.asarray(0, jnp.int32),
             failed=jnp.asarray(False), obs=jnp.zeros(self.obs_dim, jnp.float32), meas=_meas_vec(meas),
-            horizon=horizon.astype(jnp.int32),
+            horizon=horizon.astype(jnp.int32), flow_debt=_f(0.0),
         )  # fmt: skip
         obs = self._observe(state, meas, params)
         return obs, eqx.tree_at(lambda s: s.obs, state, obs)
@@ -471,8 +484,7 @@ class ClutchCore(eqx.Module):
         a = jnp.where(jnp.isfinite(a), a, 0.0)
         a = jnp.clip(a, self.action_low, self.action_high)
         if self.action in ("sigma", "flow"):
-            lo, hi = flow_limits(make_model("m2"), meas["p"], meas["p_sup"])  # (2.28) at the measurement
-            sigma = jnp.where(a[0] >= 0, a[0] * hi, -a[0] * lo)
+            sigma, _, _ = _flow_of_action(a[0], meas)
             if self.action == "sigma":
                 return sigma, ValveCommand.closed(), jnp.zeros(4), a, no, bad
             if self.model == "m1" and not self.pwm:
@@ -494,6 +506,28 @@ class ClutchCore(eqx.Module):
             duty = jnp.where(ic1, jnp.where(keep_load, a * jnp.array([1.0, 1, 0, 0]), a * jnp.array([0.0, 0, 1, 1])), a)
         applied = duty if self.action == "duty" else a
         return None, _command(duty), duty, applied, ic1, bad
+
+    def _modulate(self, action, meas: dict, debt, params: EnvParams):
+        """``(action, flow_debt)`` after the sigma-delta modulator of the ``"flow"`` action
+        (`epcjax.control.massflow.accumulate_pulses`, threshold ``params.pulse_fraction``).
+
+        The original action passes through unchanged where the modulator is off
+        (``pulse_fraction = 0``: bitwise the plain path) or the action is not finite (so that
+        `decode_action` still zeroes and counts it); other actions are not modulated.
+        """
+        if self.action != "flow" or self.model == "m2":
+            return action, debt
+        from epcjax.control.massflow import accumulate_pulses
+
+        a = jnp.asarray(action, dtype=float).reshape(1)
+        ok = jnp.all(jnp.isfinite(a))
+        a0 = jnp.clip(jnp.where(ok, a[0], 0.0), -1.0, 1.0)
+        sigma, lo, hi = _flow_of_action(a0, meas)
+        sigma_cmd, debt_new = accumulate_pulses(sigma, debt, lo, hi, params.pulse_fraction, TS)
+        # the denominator is selected before dividing (lo = 0 at p_ch = p_amb; see SMCPolicy)
+        a_cmd = sigma_cmd / jnp.maximum(jnp.where(sigma_cmd >= 0, hi, -lo), 1e-12)
+        on = (params.pulse_fraction > 0) & ok
+        return jnp.where(on, a_cmd[None], a), jnp.where(on, debt_new, debt)
 
     def _allocator(self):
         """The dynamic decomposition (Section 5.4.2) of the ``"flow"`` action: the packaged M0
@@ -547,6 +581,7 @@ class ClutchCore(eqx.Module):
         n = plant.n_states
         t0 = state.k.astype(float) * TS
         meas_now = dict(x=state.meas[0], p=state.meas[1], p_sup=state.meas[2], U=state.meas[3])
+        action, debt = self._modulate(action, meas_now, state.flow_debt, params)
         sigma, cmd, duty, applied, ic1, bad = self.decode_action(action, meas_now, state.plant)
         inputs = self._inputs(sigma, cmd, duty, t0)
         y1, code, n_steps, y_fine = self._advance(metered, inputs, state.y, t0, params)
@@ -571,7 +606,7 @@ class ClutchCore(eqx.Module):
             k=k1, y=y1, plant=state.plant, ref=state.ref, x_prev=meas_now["x"], prev_action=applied,
             on=cmd.on, t_off=cmd.t_off, ret=state.ret + reward, n_act=state.n_act + n_act,
             air=state.air + air, n_ic1=state.n_ic1 + ic1.astype(jnp.int32), failed=failure, obs=state.obs,
-            meas=_meas_vec(meas), horizon=state.horizon,
+            meas=_meas_vec(meas), horizon=state.horizon, flow_debt=debt,
         )  # fmt: skip
         obs = self._observe(nxt, meas, params)
         nxt = eqx.tree_at(lambda s: s.obs, nxt, obs)
@@ -590,6 +625,14 @@ class ClutchCore(eqx.Module):
                              y_fine[:, plant.state_names.index("x_pst")]),
         )  # fmt: skip
         return obs, nxt, reward, terminated, truncated, info
+
+
+def _flow_of_action(a, meas: dict):
+    """(sigma_v [kg/s], sigma_min, sigma_max) of a ``"sigma"``/``"flow"`` action a in [-1, 1]:
+    a sigma_max(p) for a >= 0, |a| sigma_min(p) below, with the limits (2.28) at the measured
+    p_ch, p_sup (Section 5.3.2)."""
+    lo, hi = flow_limits(make_model("m2"), meas["p"], meas["p_sup"])
+    return jnp.where(a >= 0, a * hi, -a * lo), lo, hi
 
 
 def _command(duty) -> ValveCommand:

@@ -31,7 +31,7 @@ DEFAULT_EPISODE_STEPS = 300  # 1.5 s of 5 ms intervals (the registered max_episo
 TEST_STEPS = {"step": 1800, "engagement": 3600}  # the Section 5.6 tests: 9 s and 18 s
 CORE_KEYS = ("model", "action", "pwm", "currents", "n_preview", "preview_stride", "integrator", "rk4_substeps", "n_sub")
 PARAM_KEYS = ("noise", "randomize", "length_jitter", "x0_jitter", "w_track", "w_pos", "w_act", "w_air", "w_ic1",
-              "config", "smoothing", "plant")  # fmt: skip
+              "pulse_fraction", "config", "smoothing", "plant")  # fmt: skip
 
 
 def build(model: str = "m1", action: str | None = None, reference: Any = "random", episode_steps: int | None = None,
@@ -47,7 +47,7 @@ def build(model: str = "m1", action: str | None = None, reference: Any = "random
         episode_steps: episode length in 5 ms intervals (default 300; 1800/3600 for the tests).
         kw: `ClutchCore` fields (pwm, currents, n_preview, preview_stride, integrator,
             rk4_substeps, n_sub) and `EnvParams` fields (noise, randomize, length_jitter, x0_jitter,
-            w_track, w_pos, w_act, w_air, w_ic1, config, smoothing, plant).
+            w_track, w_pos, w_act, w_air, w_ic1, pulse_fraction, config, smoothing, plant).
     """
     unknown = set(kw) - set(CORE_KEYS) - set(PARAM_KEYS)
     if unknown:

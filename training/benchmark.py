@@ -56,9 +56,20 @@ def load_policies(checkpoints: dict, core=None, params=None) -> dict:
     return out
 
 
+def pulse_name(name: str, fraction: float) -> str:
+    """The benchmark's row name of policy ``name`` behind the sigma-delta modulator."""
+    return f"{name} + pulses {fraction:g}"
+
+
 def run_benchmark(checkpoints: dict, out_dir=None, n_plants: int = 4, randomize: float = 0.5, noise: float = 0.1,
-                  t_max: float | None = None, include_smc: bool = True, progress: bool = True) -> dict:  # fmt: skip
-    """Evaluate SMC3 and the checkpoints; returns the JSON-able results (and writes them)."""
+                  t_max: float | None = None, include_smc: bool = True, progress: bool = True,
+                  pulses: list[tuple[str, float]] = ()) -> dict:  # fmt: skip
+    """Evaluate SMC3 and the checkpoints; returns the JSON-able results (and writes them).
+
+    ``pulses``: ``(name, fraction)`` pairs: policy ``name`` (SMC3 or a checkpoint's name) once
+    more with the env's sigma-delta modulator (``EnvParams.pulse_fraction = fraction``), as the
+    row `pulse_name` (name, fraction).
+    """
     from .baselines import smc_policy
 
     core, params = m0_env()
@@ -66,6 +77,13 @@ def run_benchmark(checkpoints: dict, out_dir=None, n_plants: int = 4, randomize:
     if include_smc:
         policies["SMC3"] = (smc_policy(core, params, name="SMC3"), {"algo": "smc", "privileged": "true state"})
     policies.update(load_policies(checkpoints, core, params))
+    for name, frac in pulses:
+        if name not in policies:
+            raise ValueError(f"pulses names policy {name!r}, which is not among {sorted(policies)}")
+        if not 0.0 < float(frac) <= 1.0:
+            raise ValueError(f"a pulse fraction must lie in (0, 1], got {frac} for {name!r}")
+        pol, meta = policies[name]
+        policies[pulse_name(name, frac)] = (pol, {**meta, "pulse_fraction": float(frac)})
     settings = {
         "nominal": (params, jax.random.split(jax.random.PRNGKey(0), 1)),
         "randomized": (params.replace(randomize=randomize, noise=noise),
@@ -77,10 +95,14 @@ def run_benchmark(checkpoints: dict, out_dir=None, n_plants: int = 4, randomize:
     logs = {}
     for name, (pol, meta) in policies.items():
         results["policies"][name] = {"meta": {k: v for k, v in meta.items() if k in ("algo", "env_id", "library", "residual",
-                                                                                    "privileged", "model")}}  # fmt: skip
+                                                                                    "privileged", "model",
+                                                                                    "pulse_fraction")}}  # fmt: skip
         for sname, (p, keys) in settings.items():
-            if name == "SMC3" and sname == "randomized":
-                p = p.replace(noise=0.0)  # full-state feedback: the noise would only enter the env's observation
+            p = p.replace(pulse_fraction=meta.get("pulse_fraction", 0.0))
+            if meta.get("algo") == "smc" and sname == "randomized":
+                # the privileged full-state baseline (Table 5.1's setting) runs noise-free: its measured
+                # p_ch, p_sup (flow limits, decomposition, modulator) are exact too
+                p = p.replace(noise=0.0)
             t0 = time.perf_counter()
             ev = evaluate_tests(core, p, pol, keys, t_max=t_max, progress=progress, desc=f"{name} {sname}")
             wall = time.perf_counter() - t0

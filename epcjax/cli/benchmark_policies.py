@@ -15,6 +15,9 @@ def register(sub) -> None:
     p.add_argument("--ppo", default=None, help="PPO checkpoint directory")
     p.add_argument("--apg", default=None, help="gradient-trained (APG) checkpoint directory")
     p.add_argument("--extra", action="append", default=[], metavar="NAME=DIR", help="more checkpoints")
+    p.add_argument("--pulse", action="append", default=[], metavar="NAME=FRACTION",
+                   help="policy NAME (SMC3, PPO, APG or an --extra name) once more behind the env's sigma-delta "
+                        "modulator with this pulse fraction in (0, 1] (EnvParams.pulse_fraction; repeatable)")
     p.add_argument("--plants", type=int, default=4, help="held-out randomised plants (default 4)")
     p.add_argument("--randomize", type=float, default=0.5, help="randomisation strength (default 0.5)")
     p.add_argument("--noise", type=float, default=0.1, help="sensor noise factor on Table 2.7 (default 0.1)")
@@ -34,7 +37,16 @@ def run(args: argparse.Namespace) -> int:
             raise SystemExit(f"--extra takes NAME=DIR, got {e!r}")
         k, v = e.split("=", 1)
         ck[k] = v
-    res = run_benchmark(ck, out_dir=args.out, n_plants=args.plants, randomize=args.randomize, noise=args.noise,
+    pulses = []
+    for e in args.pulse:
+        name, sep, frac = e.rpartition("=")
+        try:
+            pulses.append((name, float(frac)))
+        except ValueError:
+            sep = ""
+        if not sep or not name:
+            raise SystemExit(f"--pulse takes NAME=FRACTION, got {e!r}")
+    res = run_benchmark(ck, out_dir=args.out, pulses=pulses, n_plants=args.plants, randomize=args.randomize, noise=args.noise,
                         t_max=3.0 if args.quick else None, include_smc=not args.no_smc,
                         progress=not args.no_progress)  # fmt: skip
     print(table_markdown(res))

@@ -17,6 +17,9 @@ def register(sub) -> None:
     p.add_argument("--seeds", type=int, default=1, help="noise/plant draws (default 1)")
     p.add_argument("--randomize", type=float, default=0.0, help="domain randomisation in [0, 1] (default 0)")
     p.add_argument("--noise", type=float, default=0.0, help="sensor noise factor on Table 2.7 (default 0)")
+    p.add_argument("--pulse-fraction", type=float, default=0.0,
+                   help="M0/M1: the sigma-delta modulator's pulse threshold in [0, 1] in front of the flow action "
+                        "(EnvParams.pulse_fraction; default 0 = off)")
     p.add_argument("--quick", action="store_true", help="first 3 s of each test only")
     p.add_argument("--out", default=None, help="output directory (default CHECKPOINT/eval)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -36,7 +39,13 @@ def run(args: argparse.Namespace) -> int:
 
     pol, meta = load(args.checkpoint)
     action = "sigma" if args.model == "m2" else "flow"
-    core, params = build(args.model, action=action, n_sub=5, randomize=args.randomize, noise=args.noise)
+    if args.model == "m2" and args.pulse_fraction != 0.0:
+        raise SystemExit(f"--pulse-fraction is for the flow action of M0/M1 (M2 has no valve pulses), got {args.pulse_fraction}")
+    try:
+        core, params = build(args.model, action=action, n_sub=5, randomize=args.randomize, noise=args.noise,
+                             pulse_fraction=args.pulse_fraction)  # fmt: skip
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
     if pol.weights[0].shape[0] != core.obs_dim:
         raise SystemExit(f"the policy expects {pol.weights[0].shape[0]} observations, the {args.model} env gives {core.obs_dim}")
     keys = jax.random.split(jax.random.PRNGKey(0), args.seeds)
@@ -51,6 +60,10 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path(args.checkpoint) / "eval"
     out.mkdir(parents=True, exist_ok=True)
     name = meta.get("algo", "policy").upper() + (f"+{meta['residual']}" if meta.get("residual") else "")
+    if args.pulse_fraction > 0:
+        from training.benchmark import pulse_name
+
+        name = pulse_name(name, args.pulse_fraction)
     res = {"settings": {"eval": {"randomize": args.randomize, "noise": args.noise, "members": args.seeds}},
            "policies": {name: {"eval": {"summary": summarize(ev["members"]), "wall_s": ev["wall_s"]}}}}  # fmt: skip
     (out / "eval.json").write_text(json.dumps(res, indent=2, default=_json))
@@ -58,6 +71,7 @@ def run(args: argparse.Namespace) -> int:
     pngs = plots({name: ev["logs"]}, out)
     s = res["policies"][name]["eval"]["summary"]
     print(f"chi {s['chi']['mean']}, actuations {s['actuations']['mean']}, air {s['air_kg']['mean']} kg, "
-          f"all spec entries met: {100 * s['all_spec_fraction']:.0f} %")
+          f"all spec entries met: {100 * s['all_spec_fraction']:.0f} %, all but the two eps2: "
+          f"{100 * s['all_spec_but_eps2_fraction']:.0f} %")
     print(f"wrote {out / 'eval.json'}, {out / 'eval.md'}, " + ", ".join(str(p) for p in pngs))
     return 0

@@ -16,6 +16,10 @@ of one sign only ever opens valves of that direction.
   sigma_T/sigma_m versus t_s/T (Figs. 5.10-5.11), interpolated linearly in Delta-p = p_in - p_out
   and U_sup and inverted: t_s = T f(sigma_T/sigma_m, Delta-p, U_sup) (5.22).
 
+* `accumulate_pulses` (not in the thesis): a sigma-delta modulator in front of a
+  decomposition that merges small demands into fewer pulses (an actuation saver, R7; used by
+  the env's ``"flow"`` action with ``EnvParams.pulse_fraction > 0``, docs/rl.md).
+
 The characteristics (`ValveLUT`) are measured on M0 by `measure_lut` (a vmapped sweep, one M0
 solve per (t_s/T, Delta-p, U_sup) point over several PWM periods with the chamber pressure held by a
 1 m^3 chamber) and shipped as ``epcjax/data/valve_lut.npz``; `load_lut` reads them.
@@ -189,6 +193,43 @@ class DynamicDecomposition(eqx.Module):
 
 MEASURE_V = 1.0  # m^3: the measurement chamber, large enough to hold p_ch during the run
 MEASURE_A_PST = 1e-6  # m^2: a piston area that makes the piston force negligible
+
+
+def accumulate_pulses(sigma, debt, sigma_min, sigma_max, fraction, T):
+    """Sigma-delta (pulse-accumulating) modulation of a demanded mass flow, one interval.
+
+    Not in the thesis: an actuation saver in front of the dynamic decomposition. The demanded
+    mass ``sigma T`` is added to the ``debt`` (the demanded mass not yet commanded); a pulse is
+    commanded only once ``|debt + sigma T|`` exceeds ``fraction T max(sigma_max, |sigma_min|)``,
+    and then it commands the whole accumulated mass (clipped to the limits of the interval).
+    Small demands of alternating sign (the sliding-mode chatter at a held reference) cancel in
+    the debt instead of each costing a valve actuation, and a slow ramp's small exhaust demands
+    are merged into fewer, longer pulses. With ``fraction = 0`` every nonzero demand is passed
+    on (up to rounding), as without the modulator.
+
+    Mass balance (exact up to rounding): ``debt_new + sigma_cmd T = debt + sigma T``, so the
+    commanded mass lags the demanded one by exactly the debt. Bounded, for a demand within the
+    limits (as the env's decoded actions are): ``|debt_new|`` is at most the larger of this
+    interval's threshold and ``|debt|`` (a saturated pulse never grows the debt), so the debt
+    never exceeds the largest threshold of the episode; the threshold follows the pressures, so
+    an older debt may exceed the current one. A debt the limits cannot pay out (an exhaust debt
+    at p_ch = p_amb, where sigma_min = 0) stays until a demand of the other sign cancels it
+    (delaying that demand by at most the debt).
+
+    Args:
+        sigma: demanded sigma_v [kg/s]; debt: accumulated uncommanded mass [kg];
+        sigma_min, sigma_max: the limits (2.28) at the measured pressures [kg/s] (sigma_min <= 0);
+        fraction: the pulse threshold as a fraction of the larger limit's mass per interval [-];
+        T: the control interval [s].
+
+    Returns:
+        ``(sigma_cmd, debt_new)`` [kg/s], [kg].
+    """
+    m = debt + sigma * T  # demanded, not yet commanded mass [kg]
+    threshold = fraction * T * jnp.maximum(sigma_max, -sigma_min)
+    fire = jnp.abs(m) > threshold
+    sigma_cmd = jnp.where(fire, jnp.clip(m / T, sigma_min, sigma_max), 0.0)
+    return sigma_cmd, m - sigma_cmd * T
 
 
 def pwm_schedule(duty, T, n_periods: int, resolution: float = 1e-6) -> DutySchedule:

@@ -16,6 +16,7 @@ from epcjax.control.massflow import (
     COMBINATIONS,
     DynamicDecomposition,
     StaticDecomposition,
+    accumulate_pulses,
     load_lut,
     mean_flow_on_m0,
     valve_max_flows,
@@ -120,3 +121,48 @@ def test_mean_flow_matches_demand_on_m0(lut):
         m, code = f(jnp.asarray(sig), jnp.asarray(p_ch))
         assert int(code) == 0
         assert abs(float(m) / sig - 1.0) < TOL, (sig, p_ch, float(m))
+
+
+_ACC = jax.jit(lambda s, d, lo, hi, f: accumulate_pulses(s, d, lo, hi, f, T))
+
+
+_LIMIT = st.floats(1e-4, 5e-3)
+
+
+@settings(max_examples=40, deadline=None)
+@given(steps=st.lists(st.tuples(st.floats(-1.0, 1.0), _LIMIT, _LIMIT), min_size=1, max_size=30),
+       fraction=st.floats(0.0, 0.5))  # fmt: skip
+def test_accumulated_pulses_conserve_the_demanded_mass(steps, fraction):
+    """Mass balance debt_new + sigma_cmd T = debt + sigma T (the commanded mass lags the demanded
+    one by exactly the debt), commands within the limits, pulses only above the threshold, and
+    |debt_new| <= max(threshold, |debt|), with limits that change every interval (the pressures)."""
+    debt, commanded, demanded, thr_max = 0.0, 0.0, 0.0, 0.0
+    for a, lo, hi in steps:
+        sigma_min, sigma_max = -lo, hi
+        sigma = a * (hi if a >= 0 else lo)  # a demand within the limits, as the env decodes it
+        thr = fraction * T * max(hi, lo)
+        s_cmd, d_new = (float(v) for v in _ACC(sigma, debt, sigma_min, sigma_max, fraction))
+        m = debt + sigma * T
+        assert d_new + s_cmd * T == pytest.approx(m, rel=1e-12, abs=1e-20)
+        assert sigma_min - 1e-18 <= s_cmd <= sigma_max + 1e-18
+        assert (s_cmd != 0.0) == (abs(m) > thr) or m == 0.0
+        assert abs(d_new) <= max(thr, abs(debt)) * (1 + 1e-9) + 1e-20
+        thr_max = max(thr_max, thr)
+        assert abs(d_new) <= thr_max * (1 + 1e-9) + 1e-20
+        debt, commanded, demanded = d_new, commanded + s_cmd * T, demanded + sigma * T
+    assert commanded + debt == pytest.approx(demanded, rel=1e-9, abs=1e-18)
+
+
+def test_accumulated_pulses_cancel_alternating_demands_and_merge_small_ones():
+    lo, hi = -2e-3, 2e-3
+    f = 0.05  # threshold 0.05 T hi = 5e-7 kg
+    debt, fired = 0.0, 0
+    for k in range(40):  # chatter: +-2 % of the limit, which the plain path would pulse each time
+        s, debt = _ACC((-1) ** k * 0.02 * hi, debt, lo, hi, f)
+        fired += float(s) != 0.0
+    assert fired == 0 and abs(float(debt)) < 1e-12
+    debt, n_fire = 0.0, 0
+    for k in range(40):  # a steady 1.2 % demand: 4.8 % < 5 % after 4 intervals, one 6 % pulse every 5th
+        s, debt = _ACC(0.012 * hi, debt, lo, hi, f)
+        n_fire += float(s) != 0.0
+    assert n_fire == 8

@@ -185,3 +185,35 @@ def test_band_cost_is_the_settled_band_excess():
     np.testing.assert_allclose(c, expect, rtol=1e-9, atol=1e-15)
     # the first settle seconds of an episode are exempt (the piston starts from rest anywhere)
     assert float(band_cost(ref, 0.5 * BAND_SETTLE, 0.5 * X100)) == 0.0
+
+
+@pytest.mark.parametrize(
+    "argv, match",
+    [(["--pulse", "SMC3"], "NAME=FRACTION"), (["--pulse", "SMC3=x"], "NAME=FRACTION"), (["--pulse", "=0.1"], "NAME=FRACTION")],
+)
+def test_benchmark_policies_rejects_malformed_pulse_arguments(argv, match):
+    from epcjax.cli import main
+
+    with pytest.raises(SystemExit, match=match):
+        main(["benchmark-policies", "--no-progress", *argv])
+
+
+@pytest.mark.parametrize("pulses, match", [([("PPO", 0.01)], "not among"), ([("SMC3", 0.0)], r"\(0, 1\]"),
+                                           ([("SMC3", 1.5)], r"\(0, 1\]")])  # fmt: skip
+def test_run_benchmark_rejects_bad_pulse_rows_before_evaluating(pulses, match):
+    from training.benchmark import run_benchmark
+
+    with pytest.raises(ValueError, match=match):
+        run_benchmark({}, pulses=pulses, progress=False)
+
+
+@pytest.mark.parametrize("argv, match", [(["--model", "m2", "--pulse-fraction", "0.1"], "M2 has no valve pulses"),
+                                         (["--pulse-fraction", "1.5"], r"pulse_fraction must lie in \[0, 1\]")])  # fmt: skip
+def test_evaluate_rejects_a_bad_pulse_fraction_before_running(argv, match):
+    from pathlib import Path
+
+    from epcjax.cli import main
+
+    ckpt = Path(__file__).parents[2] / "bench/results/rl/apg-m2-residual-gain/best"
+    with pytest.raises(SystemExit, match=match):
+        main(["evaluate", str(ckpt), "--no-progress", *argv])
