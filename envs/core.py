@@ -524,8 +524,7 @@ class ClutchCore(eqx.Module):
         a0 = jnp.clip(jnp.where(ok, a[0], 0.0), -1.0, 1.0)
         sigma, lo, hi = _flow_of_action(a0, meas)
         sigma_cmd, debt_new = accumulate_pulses(sigma, debt, lo, hi, params.pulse_fraction, TS)
-        # the denominator is selected before dividing (lo = 0 at p_ch = p_amb; see SMCPolicy)
-        a_cmd = sigma_cmd / jnp.maximum(jnp.where(sigma_cmd >= 0, hi, -lo), 1e-12)
+        a_cmd = action_of_flow(sigma_cmd, lo, hi)
         on = (params.pulse_fraction > 0) & ok
         return jnp.where(on, a_cmd[None], a), jnp.where(on, debt_new, debt)
 
@@ -633,6 +632,15 @@ def _flow_of_action(a, meas: dict):
     p_ch, p_sup (Section 5.3.2)."""
     lo, hi = flow_limits(make_model("m2"), meas["p"], meas["p_sup"])
     return jnp.where(a >= 0, a * hi, -a * lo), lo, hi
+
+
+def action_of_flow(sigma, sigma_min, sigma_max):
+    """The ``"sigma"``/``"flow"`` action that decodes to sigma_v [kg/s] (the inverse of
+    `_flow_of_action`): sigma / sigma_max for sigma >= 0, sigma / |sigma_min| below.
+
+    The denominator is selected before dividing: at p_ch = p_amb the exhaust limit sigma_min is
+    0, and a division in an unselected branch (0/0) would put NaN into gradients through here."""
+    return sigma / jnp.maximum(jnp.where(sigma >= 0, sigma_max, -sigma_min), 1e-12)
 
 
 def _command(duty) -> ValveCommand:

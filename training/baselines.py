@@ -13,7 +13,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax.numpy as jnp
 
-from envs.core import TS, ClutchCore, EnvParams, EnvState
+from envs.core import TS, ClutchCore, EnvParams, EnvState, action_of_flow
 from epcjax.smoothing import DEFAULT, Smoothing
 
 
@@ -43,9 +43,7 @@ class SMCPolicy(eqx.Module):
             ref = eqx.tree_at(lambda r: r.r, ref, ref.r + shift(ref.r))
         cmd, _ = self.ctrl(jnp.zeros(()), truth, ref, meas, TS)
         lo, hi = flow_limits(make_model("m2"), m[1], m[2])
-        # the denominator is selected before dividing: at p_ch = p_amb the exhaust limit lo is 0,
-        # and a division in an unselected branch (0/0) would put NaN into gradients through here
-        a = cmd.sigma / jnp.maximum(jnp.where(cmd.sigma >= 0, hi, -lo), 1e-12)
+        a = action_of_flow(cmd.sigma, lo, hi)  # NaN-safe in gradients at p_ch = p_amb
         return jnp.reshape(a, (1,))
 
 
