@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from epcjax.control.base import Measurement
@@ -132,6 +132,7 @@ _LIMIT = st.floats(1e-4, 5e-3)
 @settings(max_examples=40, deadline=None)
 @given(steps=st.lists(st.tuples(st.floats(-1.0, 1.0), _LIMIT, _LIMIT), min_size=1, max_size=30),
        fraction=st.floats(0.0, 0.5))  # fmt: skip
+@example(steps=[(4.3e-308, 1e-4, 1e-4)], fraction=0.0)  # a subnormal demanded mass (flushed to 0)
 def test_accumulated_pulses_conserve_the_demanded_mass(steps, fraction):
     """Mass balance debt_new + sigma_cmd T = debt + sigma T (the commanded mass lags the demanded
     one by exactly the debt), commands within the limits, pulses only above the threshold, and
@@ -145,7 +146,10 @@ def test_accumulated_pulses_conserve_the_demanded_mass(steps, fraction):
         m = debt + sigma * T
         assert d_new + s_cmd * T == pytest.approx(m, rel=1e-12, abs=1e-20)
         assert sigma_min - 1e-18 <= s_cmd <= sigma_max + 1e-18
-        assert (s_cmd != 0.0) == (abs(m) > thr) or m == 0.0
+        # XLA on CPU flushes subnormals to zero (found by hypothesis: m = 2.2e-313 kg did not fire
+        # at fraction 0), so a subnormal m counts as 0 here
+        m_xla = m if abs(m) >= np.finfo(float).tiny else 0.0
+        assert (s_cmd != 0.0) == (abs(m_xla) > thr) or m_xla == 0.0
         assert abs(d_new) <= max(thr, abs(debt)) * (1 + 1e-9) + 1e-20
         thr_max = max(thr_max, thr)
         assert abs(d_new) <= thr_max * (1 + 1e-9) + 1e-20
