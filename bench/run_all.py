@@ -3,7 +3,8 @@
     python bench/run_all.py [--quick | --full] [--skip NAME ...] [--summary-only]
 
 Runs, one after another in fresh processes (so that no two compete for the CPU): bench/solve.py
-(if present), work_precision.py, throughput.py, gradients.py, compile_time.py; each writes
+(if present), work_precision.py, throughput.py, gradients.py, compile_time.py, m0_env_bound.py;
+each writes
 bench/results/<name>.json and .md. Then SUMMARY.md: the machine, the key numbers (medians,
 ratios) and each target of the issue marked met or not met. The default is a reduced form
 sized for the shared 2-core machine (M0 work precision on 1e-4..1e-8 with five methods, M0
@@ -37,6 +38,7 @@ BENCHES = {
                    "--env-batch", "1024", "--env-steps", "20"],
     "gradients": ["--rounds", "3"],
     "compile_time": ["--only", "M0 (default", "old default", "M1 (Rodas5P)", "M2, diffrax Tsit5", "jacfwd", "grad"],
+    "m0_env_bound": ["--batch", "1024", "--steps", "10", "--iters", "50", "--rounds", "3"],
 }
 FULL = {name: [] for name in BENCHES}
 QUICK = {
@@ -45,6 +47,7 @@ QUICK = {
     "throughput": ["--batches", "1", "16", "--m0-max-batch", "16", "--env-batch", "64", "--env-steps", "20"],
     "gradients": ["--rounds", "2"],
     "compile_time": ["--only", "default", "old default"],
+    "m0_env_bound": ["--batch", "64", "--steps", "3", "--iters", "20", "--rounds", "2"],
 }
 
 
@@ -70,7 +73,8 @@ def _fmt(v, nd=3):
 
 
 def summary(runs: list[dict]) -> str:
-    wp, tp, gr, ct, sv = (_load(n) for n in ("work_precision", "throughput", "gradients", "compile_time", "solve"))
+    wp, tp, gr, ct, sv, eb = (_load(n) for n in ("work_precision", "throughput", "gradients", "compile_time", "solve",
+                                                 "m0_env_bound"))
     mach = next((d["machine"] for d in (wp, tp, gr, ct, sv) if d), {})
     L = ["# Benchmark summary (issue 6)", "",
          f"Machine: {mach.get('cpu')}, {mach.get('cores')} cores **shared with other engineers' jobs** (1-min load "
@@ -178,6 +182,11 @@ def summary(runs: list[dict]) -> str:
                 txt = f"{judged['env_steps_per_s']:.3g} env steps/s ({judged['core'] or 'default'}, the registered default)"
                 if judged is not best:
                     txt += f"; best configuration {best['env_steps_per_s']:.3g} ({best['core']})"
+                if model == "m0" and eb:
+                    txt += (f"; ceiling from the vector-field evaluations alone {eb['ceiling_vector_field']:.3g} at batch "
+                            f"{eb['batch']} (m0_env_bound.md: {eb['env']['solver_steps_mean']:.0f} solver steps per env step, "
+                            f"the target leaves {1e6 * eb['target_budget_per_step_s']:.2f} us per step and lane, one "
+                            f"evaluation costs {1e6 * eb['parts']['vector_field']:.2f} us)")
                 targets.append((name, txt, judged["env_steps_per_s"] >= need))  # fmt: skip
             else:
                 e = tp.get("env_like", {}).get(model)
@@ -186,6 +195,17 @@ def summary(runs: list[dict]) -> str:
                 targets.append((name, "env not measured at batch 1024 in this run; plant-step ceiling: "
                                 + (f"{best['plant_steps_per_s']:.3g} plant steps/s at batch {e['batch']}" if best else "none"),
                                 None))  # fmt: skip
+    if eb:
+        e, pt = eb["env"], eb["parts"]
+        L += ["## The M0 env's ceiling (`m0_env_bound.json`)", "",
+              f"Batch {eb['batch']}, {eb['solver']} at {eb['rtol']:g}: {e['solver_steps_mean']:.1f} solver steps per env step "
+              f"on average, {e['solver_steps_slowest_lane']:.1f} for the slowest lane; per lane: one vector-field evaluation "
+              f"{1e6 * pt['vector_field']:.2f} us, the {eb['evals_per_step']} evaluations of a step "
+              f"{1e6 * eb['per_step_vector_field_s']:.1f} us, a measured loop iteration "
+              f"{1e6 * eb['measured_per_lane_iteration_s']:.1f} us; the reset {100 * eb['reset_share']:.1f} % of a step. "
+              f"Env {eb['measured_env_steps_per_s']:.0f} env steps/s; ceiling from the evaluations alone "
+              f"{eb['ceiling_vector_field']:.0f}; the target {eb['target']:.0e} leaves "
+              f"{1e6 * eb['target_budget_per_step_s']:.2f} us per solver step and lane.", ""]  # fmt: skip
     # compile
     if ct:
         L += ["## Compile time (`compile_time.json`)", "", "| entry point | first call [s] | compile estimate [s] |", "|---|---|---|"]

@@ -1,0 +1,237 @@
+"""Where the time of the M0 env goes, and the ceiling it puts on ClutchM0-v0's throughput.
+
+    python bench/m0_env_bound.py [--batch 1024] [--steps 5]
+
+The issue's target is >= 1e4 env steps/s for ``epcjax/ClutchM0-v0`` at batch 1024 on this
+CPU. This benchmark measures, side by side in one process and on the env's own plant (the
+metered M0, 20 states, with each lane's domain-randomised parameters as traced values):
+
+1. **The env's pieces**: ``jax.vmap(core.step)`` (transition + auto-reset),
+   ``jax.vmap(core.transition)`` alone and ``jax.vmap(core.reset)`` alone, each as a
+   ``lax.scan`` over ``--steps`` env steps of uniform random duty actions inside one jit
+   (`_wp.interleaved`: medians of alternating calls). The solver steps per env step come from
+   ``info["solver_steps"]``: their mean, and the mean over env steps of the slowest lane's
+   count (a vmapped adaptive loop runs until its slowest lane is done).
+2. **The per-lane costs of one Rodas5P step's parts** at the same batch, each in a jitted
+   ``fori_loop`` of dependent iterations: one vector-field evaluation, the coloured
+   finite-difference Jacobian (1 + n_colours evaluations in one batched call), the inverse of
+   W (20 x 20) and one W^-1 matvec. (Timed alone; inside the solver's loop XLA fuses and
+   overlaps some of them, so their sum can exceed the measured cost of a loop iteration.)
+3. **Ceilings** on env steps/s: (a) the vector-field evaluations of a step alone (the FD
+   Jacobian's and the s - 1 further stages') at the mean step count, i.e. free linear algebra,
+   no lockstep waste, no set-up: an upper bound for any scheme that takes these steps with these
+   evaluations; (b) the sum of the parts timed alone at the mean step count (an estimate, not
+   a bound: see 2.); against (c) the measured env. And the budget the target leaves per solver step and lane.
+
+Writes bench/results/m0_env_bound.json and .md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import _wp
+from _common import machine, write
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from envs.core import ClutchCore  # noqa: E402
+
+from epcjax import _hotpath, _rosenbrock  # noqa: E402
+from epcjax.control.loop import Metered  # noqa: E402
+from epcjax.solve import ROSENBROCK  # noqa: E402
+
+TARGET = 1e4  # env steps/s at batch 1024 (issue 6)
+
+
+def env_pieces(core: ClutchCore, params, batch: int, n_steps: int, rounds: int) -> dict:
+    keys = jax.random.split(jax.random.PRNGKey(0), batch)
+    _, state0 = jax.vmap(core.reset, in_axes=(0, None))(keys, params)
+    lo, hi = jnp.asarray(core.action_low), jnp.asarray(core.action_high)
+
+    def rollout_of(fn):
+        @jax.jit
+        def rollout(state, key):
+            def body(st, k):
+                ka, ks = jax.random.split(k)
+                a = lo + (hi - lo) * jax.random.uniform(ka, (batch, core.action_dim))
+                out = jax.vmap(fn, in_axes=(0, 0, 0, None))(jax.random.split(ks, batch), st, a, params)
+                return out[1], out[5]["solver_steps"]
+
+            return jax.lax.scan(body, state, jax.random.split(key, n_steps))
+
+        return rollout
+
+    @jax.jit
+    def resets(key):
+        def body(acc, k):
+            obs, _ = jax.vmap(core.reset, in_axes=(0, None))(jax.random.split(k, batch), params)
+            return acc + jnp.sum(obs), None
+
+        return jax.lax.scan(body, jnp.zeros((), jnp.float32), jax.random.split(key, n_steps))[0]
+
+    step, trans = rollout_of(core.step), rollout_of(core.transition)
+    t = time.perf_counter()
+    # the timed rollouts start from the state after one rollout from rest (the first control
+    # steps from rest are not typical: the chamber is at ambient pressure)
+    state1, _ = jax.block_until_ready(step(state0, jax.random.PRNGKey(1)))
+    compile_s = time.perf_counter() - t
+    key = jax.random.PRNGKey(2)
+    _, n_solver = step(state1, key)
+    n_solver = np.asarray(n_solver)  # (n_steps, batch)
+    tm = _wp.interleaved({
+        "step": lambda: jax.block_until_ready(step(state1, key)),
+        "transition": lambda: jax.block_until_ready(trans(state1, key)),
+        "reset": lambda: jax.block_until_ready(resets(key)),
+    }, rounds=rounds)  # fmt: skip
+    out = dict(first_call_s=compile_s, solver_steps_mean=float(n_solver.mean()),
+               solver_steps_slowest_lane=float(n_solver.max(axis=1).mean()))  # fmt: skip
+    for k, v in tm.items():
+        out[k] = dict(median_s=v["median_s"], min_s=v["min_s"], per_s=batch * n_steps / v["median_s"])
+    return out
+
+
+def part_costs(core: ClutchCore, params, batch: int, iters: int, rounds: int) -> dict:
+    """Per-lane seconds of the parts of one Rodas5P step of the env's plant, at ``batch`` lanes."""
+    keys = jax.random.split(jax.random.PRNGKey(3), batch)
+    _, st = jax.vmap(core.reset, in_axes=(0, None))(keys, params)
+    plant0 = Metered(core.plant_model(core.default_params().plant, params.smoothing))
+    scale = jnp.asarray(plant0.state_scale)
+    sparsity = _hotpath.jacobian_sparsity(plant0)
+    duty = jnp.tile(jnp.array([1.0, 1.0, 0.0, 0.0]), (batch, 1))  # both load valves switched on
+    gamma = float(ROSENBROCK[params.config.solver].gamma)
+    h = 1e-5  # s: a typical step inside a valve transient
+
+    def f_of(plant_p, d):
+        fast = _hotpath.prepare_model(Metered(core.plant_model(plant_p, params.smoothing)))
+        from epcjax.inputs import DutySchedule
+
+        u = DutySchedule.constant(d, allow_ic1=True)
+        return lambda t, z: fast.vector_field(t, z * scale, u(t, z * scale, fast)) / scale
+
+    z0 = st.y / scale
+
+    def loop(one):
+        @jax.jit
+        def run(z):
+            def body(_, zz):
+                return zz + 1e-300 * jax.vmap(one)(st.plant, duty, zz)
+
+            return jax.lax.fori_loop(0, iters, body, z)
+
+        return run
+
+    def vf(p, d, z):
+        return f_of(p, d)(0.0, z)
+
+    def jac(p, d, z):
+        f0, J = _rosenbrock._fd_jacobian(f_of(p, d), 0.0, z, sparsity)
+        return f0 + jnp.sum(J, axis=1)  # every entry used: nothing is dead code
+
+    def inv(p, d, z):
+        J = jnp.diag(z) + 1e-3  # a dense 20 x 20 W with the state on its diagonal
+        return jnp.sum(jnp.linalg.inv(jnp.eye(z.shape[0]) / (h * gamma) - J), axis=1)
+
+    Wi = jax.random.normal(jax.random.PRNGKey(4), (batch, z0.shape[1], z0.shape[1]))
+
+    @jax.jit
+    def matvec(z):
+        def body(_, zz):
+            return zz + 1e-300 * jnp.einsum("bij,bj->bi", Wi, zz)
+
+        return jax.lax.fori_loop(0, iters, body, z)
+
+    fns = {"vector_field": loop(vf), "fd_jacobian": loop(jac), "inverse": loop(inv), "matvec": matvec}
+    tm = _wp.interleaved({k: (lambda f=f: jax.block_until_ready(f(z0))) for k, f in fns.items()}, rounds=rounds)
+    out = {k: v["median_s"] / (iters * batch) for k, v in tm.items()}
+    out["n_colors"] = int(sparsity.n_colors)
+    out["n_states"] = int(z0.shape[1])
+    return out
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--batch", type=int, default=1024)
+    ap.add_argument("--steps", type=int, default=10, help="env steps per timed rollout")
+    ap.add_argument("--iters", type=int, default=200, help="iterations per timed part loop")
+    ap.add_argument("--rounds", type=int, default=3)
+    args = ap.parse_args(argv)
+    core = ClutchCore(model="m0")
+    params = core.default_params()
+    tab = ROSENBROCK[params.config.solver]
+    s = int(tab.A.shape[0])
+    print(f"parts at batch {args.batch} ...", flush=True)
+    parts = part_costs(core, params, args.batch, args.iters, args.rounds)
+    print({k: f"{v:.3g}" for k, v in parts.items()}, flush=True)
+    print(f"env at batch {args.batch}, {args.steps} steps ...", flush=True)
+    env = env_pieces(core, params, args.batch, args.steps, args.rounds)
+    evals = 1 + parts["n_colors"] + (s - 1)
+    # the evaluations of a step: the batched 1 + n_colours of the FD Jacobian (cheaper per
+    # evaluation than one alone: a wider kernel) and the s - 1 further stages
+    per_step_f = parts["fd_jacobian"] + (s - 1) * parts["vector_field"]
+    per_step_parts = parts["fd_jacobian"] + parts["inverse"] + (s - 1) * parts["vector_field"] + s * parts["matvec"]
+    n_mean, n_slow = env["solver_steps_mean"], env["solver_steps_slowest_lane"]
+    measured = env["step"]["per_s"]
+    per_iter = 1.0 / (measured * n_slow)  # s per lane and loop iteration, against the slowest lane
+    ceil_f = 1.0 / (n_mean * per_step_f)
+    ceil_parts = 1.0 / (n_mean * per_step_parts)
+    budget = 1.0 / (TARGET * n_mean)  # s per solver step and lane that the target leaves
+    payload = dict(machine=machine(), batch=args.batch, env_steps=args.steps, solver=params.config.solver,
+                   rtol=float(params.config.rtol), stages=s, evals_per_step=evals, parts=parts, env=env,
+                   per_step_vector_field_s=per_step_f, per_step_parts_s=per_step_parts,
+                   measured_per_lane_iteration_s=per_iter, ceiling_vector_field=ceil_f, ceiling_parts=ceil_parts,
+                   measured_env_steps_per_s=measured, target=TARGET, target_budget_per_step_s=budget,
+                   reset_share=env["reset"]["median_s"] / env["step"]["median_s"])  # fmt: skip
+    us = 1e6
+    table = f"""# Where the M0 env's time goes (bench/m0_env_bound.py)
+
+Machine: {payload['machine']['cpu']}, {payload['machine']['cores']} cores, load {payload['machine']['load_avg_1min']}, {payload['machine']['date']}.
+`ClutchM0-v0` core (metered M0, {parts['n_states']} states, {params.config.solver} at rtol = atol = {params.config.rtol:g}),
+batch {args.batch}, {args.steps} env steps of uniform random duties per timed rollout (after {args.steps} untimed ones from rest),
+medians of {args.rounds} interleaved rounds.
+
+| env piece | median [s] | env steps/s |
+|---|---|---|
+| `vmap(step)` (transition + auto-reset) | {env['step']['median_s']:.3f} | {env['step']['per_s']:.0f} |
+| `vmap(transition)` | {env['transition']['median_s']:.3f} | {env['transition']['per_s']:.0f} |
+| `vmap(reset)` | {env['reset']['median_s']:.4f} | {env['reset']['per_s']:.3g} |
+
+Solver steps per env step: {n_mean:.1f} on average, {n_slow:.1f} for the slowest lane (what the vmapped loop waits for).
+
+| part of one solver step, per lane at batch {args.batch} | us |
+|---|---|
+| one vector-field evaluation | {parts['vector_field'] * us:.2f} |
+| coloured FD Jacobian (1 + {parts['n_colors']} evaluations) | {parts['fd_jacobian'] * us:.2f} |
+| inverse of W ({parts['n_states']} x {parts['n_states']}) | {parts['inverse'] * us:.2f} |
+| one W^-1 matvec | {parts['matvec'] * us:.3f} |
+| the evaluations of a step (Jacobian + {s - 1} stages: {evals}) | {per_step_f * us:.1f} |
+| sum of the parts for a step (+ inverse, {s} matvecs) | {per_step_parts * us:.1f} |
+| measured per lane and loop iteration (env, slowest lane) | {per_iter * us:.1f} |
+| **what the target leaves per solver step** ({TARGET:.0e} env steps/s x {n_mean:.0f} steps) | **{budget * us:.2f}** |
+
+| ceiling on env steps/s at batch {args.batch} | env steps/s | vs target {TARGET:.0e} |
+|---|---|---|
+| (a) vector field alone, mean step count | {ceil_f:.0f} | {ceil_f / TARGET:.2f}x |
+| (b) the parts timed alone, mean step count (an estimate: alone they cost more than in the loop) | {ceil_parts:.0f} | {ceil_parts / TARGET:.2f}x |
+| (c) measured env | {measured:.0f} | {measured / TARGET:.3f}x |
+
+The reset costs {100 * payload['reset_share']:.1f} % of an env step. (a) and (b) leave out the lockstep
+waste (slowest lane / mean = {n_slow / n_mean:.2f}), the step-size control, the saving and the set-up;
+(a) also the linear algebra. With ~{n_mean:.0f} steps per 5 ms the target leaves {budget * us:.2f} us per
+solver step and lane, {budget / parts['vector_field']:.1f}x the cost of one vector-field evaluation
+({parts['vector_field'] * us:.2f} us): out of reach on this CPU for any scheme that resolves the valve
+transients with these steps, whatever its linear algebra. It needs fewer steps per interval or a
+much cheaper right-hand side.
+"""
+    write("m0_env_bound", payload, table)
+    return payload
+
+
+if __name__ == "__main__":
+    main()
