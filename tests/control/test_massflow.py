@@ -133,6 +133,8 @@ _LIMIT = st.floats(1e-4, 5e-3)
 @given(steps=st.lists(st.tuples(st.floats(-1.0, 1.0), _LIMIT, _LIMIT), min_size=1, max_size=30),
        fraction=st.floats(0.0, 0.5))  # fmt: skip
 @example(steps=[(4.3e-308, 1e-4, 1e-4)], fraction=0.0)  # a subnormal demanded mass (flushed to 0)
+# |m| one ulp above the threshold in numpy's arithmetic, not in XLA's (found by hypothesis)
+@example(steps=[(-0.625, 0.00390625, 0.00390625), (0.375, 0.001953125, 0.003047488975676083)], fraction=0.375)
 def test_accumulated_pulses_conserve_the_demanded_mass(steps, fraction):
     """Mass balance debt_new + sigma_cmd T = debt + sigma T (the commanded mass lags the demanded
     one by exactly the debt), commands within the limits, pulses only above the threshold, and
@@ -149,7 +151,10 @@ def test_accumulated_pulses_conserve_the_demanded_mass(steps, fraction):
         # XLA on CPU flushes subnormals to zero (found by hypothesis: m = 2.2e-313 kg did not fire
         # at fraction 0), so a subnormal m counts as 0 here
         m_xla = m if abs(m) >= np.finfo(float).tiny else 0.0
-        assert (s_cmd != 0.0) == (abs(m_xla) > thr) or m_xla == 0.0
+        # at the threshold itself (within rounding: XLA and numpy may round m and thr apart by
+        # an ulp) either decision is right
+        at_threshold = abs(abs(m_xla) - thr) <= 1e-12 * max(thr, abs(m_xla))
+        assert (s_cmd != 0.0) == (abs(m_xla) > thr) or m_xla == 0.0 or at_threshold
         assert abs(d_new) <= max(thr, abs(debt)) * (1 + 1e-9) + 1e-20
         thr_max = max(thr_max, thr)
         assert abs(d_new) <= thr_max * (1 + 1e-9) + 1e-20
