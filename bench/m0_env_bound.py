@@ -21,7 +21,9 @@ metered M0, 20 states, with each lane's domain-randomised parameters as traced v
    Jacobian's and the s - 1 further stages') at the mean step count, i.e. free linear algebra,
    no lockstep waste, no set-up: an upper bound for any scheme that takes these steps with these
    evaluations; (b) the sum of the parts timed alone at the mean step count (an estimate, not
-   a bound: see 2.); against (c) the measured env. And the budget the target leaves per solver step and lane.
+   a bound: see 2.); against (c) the measured env; and (d) for a scheme that split the
+   valve blocks from the chamber/piston block: the steps of one valve's transient alone (3
+   states, one pulse per 5 ms) for the two valves that switch in each interval. And the budget the target leaves per solver step and lane.
 
 Writes bench/results/m0_env_bound.json and .md.
 """
@@ -41,7 +43,7 @@ import _wp
 from _common import machine, write
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from envs.core import ClutchCore  # noqa: E402
+from envs.core import TS, ClutchCore  # noqa: E402
 
 from epcjax import _hotpath, _rosenbrock  # noqa: E402
 from epcjax.control.loop import Metered  # noqa: E402
@@ -155,6 +157,51 @@ def part_costs(core: ClutchCore, params, batch: int, iters: int, rounds: int) ->
     return out
 
 
+def valve_block(params, batch: int, rounds: int) -> dict:
+    """One valve alone (the small load valve's i, v, x; 3 states), one PWM pulse per 5 ms with a
+    uniform random switch-off instant in [0.2, 5] ms, the chamber held at 3 bar: the solver
+    steps of its transient and the per-lane cost of a step, vmapped over ``batch`` pulses at the
+    env's solver and tolerance. What a scheme that integrated each valve block apart from the
+    chamber/piston block (multirate, waveform relaxation) would at least pay per valve."""
+    from epcjax.models.m0 import _four_valves
+    from epcjax.params import default_params
+    from epcjax.physics import power_stage
+    from epcjax.physics import valve as pv
+
+    p = default_params("m0")
+    sl = jax.tree_util.tree_map(lambda a: a[..., 0], _four_valves(p))
+    d, c, sm = p.disturbances, p.constants, params.smoothing
+    scale = jnp.array([1.0, 1.0, 1e-3])  # M0's state scale of (i, v, x)
+    cfg = params.config
+    p_ch = 3e5
+
+    def one(t_off):
+        def step_rhs(t_start, t_stop):
+            md = jnp.where(t_start < t_off, 1.0, 0.0)  # the input held on the step (PWM on, then off)
+
+            def f(t, z):
+                i, v, x = z * scale
+                u = power_stage.terminal_voltage(md, i, d.U_sup, p.power_stage, sm)  # (2.43)
+                return pv.valve_rates(i, v, x, md, d.U_sup, d.p_sup, p_ch, u, sl, c.mu0, sm) / scale
+
+            return f
+
+        res = _rosenbrock.integrate(
+            step_rhs, jnp.zeros(3), 0.0, TS, jnp.array([TS]), jnp.array([t_off]), rtol=cfg.rtol, atol=cfg.atol,
+            dt0=cfg.dt0, pcoeff=cfg.pcoeff, icoeff=cfg.icoeff, max_steps=4096, tableau=ROSENBROCK[cfg.solver],
+            autonomous=True,
+        )  # fmt: skip
+        return res.num_steps, res.result
+
+    run = jax.jit(jax.vmap(one))
+    t_off = jax.random.uniform(jax.random.PRNGKey(5), (batch,), minval=0.2e-3, maxval=TS)
+    n, code = jax.block_until_ready(run(t_off))
+    n = np.asarray(n)
+    tm = _wp.interleaved({"valve": lambda: jax.block_until_ready(run(t_off))}, rounds=rounds)["valve"]
+    return dict(steps_mean=float(n.mean()), steps_max=int(n.max()), failures=int(np.sum(np.asarray(code) != 0)),
+                median_s=tm["median_s"], per_lane_iteration_s=tm["median_s"] / (batch * n.max()))  # fmt: skip
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--batch", type=int, default=1024)
@@ -169,6 +216,9 @@ def main(argv=None) -> dict:
     print(f"parts at batch {args.batch} ...", flush=True)
     parts = part_costs(core, params, args.batch, args.iters, args.rounds)
     print({k: f"{v:.3g}" for k, v in parts.items()}, flush=True)
+    print(f"one valve alone at batch {args.batch} ...", flush=True)
+    vb = valve_block(params, args.batch, args.rounds)
+    print(vb, flush=True)
     print(f"env at batch {args.batch}, {args.steps} steps ...", flush=True)
     env = env_pieces(core, params, args.batch, args.steps, args.rounds)
     evals = 1 + parts["n_colors"] + (s - 1)
@@ -182,11 +232,15 @@ def main(argv=None) -> dict:
     ceil_f = 1.0 / (n_mean * per_step_f)
     ceil_parts = 1.0 / (n_mean * per_step_parts)
     budget = 1.0 / (TARGET * n_mean)  # s per solver step and lane that the target leaves
+    # a split scheme pays at least the transients of the valves that switch: under uniform random
+    # duties the two valves of the direction kept by the IC1 projection pulse in every interval
+    ceil_split = 1.0 / (2 * vb["steps_mean"] * vb["per_lane_iteration_s"])
     payload = dict(machine=machine(), batch=args.batch, env_steps=args.steps, solver=params.config.solver,
                    rtol=float(params.config.rtol), stages=s, evals_per_step=evals, parts=parts, env=env,
                    per_step_vector_field_s=per_step_f, per_step_parts_s=per_step_parts,
                    measured_per_lane_iteration_s=per_iter, ceiling_vector_field=ceil_f, ceiling_parts=ceil_parts,
                    measured_env_steps_per_s=measured, target=TARGET, target_budget_per_step_s=budget,
+                   valve_block=vb, ceiling_split_valves=ceil_split,
                    reset_share=env["reset"]["median_s"] / env["step"]["median_s"])  # fmt: skip
     us = 1e6
     table = f"""# Where the M0 env's time goes (bench/m0_env_bound.py)
@@ -220,6 +274,14 @@ Solver steps per env step: {n_mean:.1f} on average, {n_slow:.1f} for the slowest
 | (a) vector field alone, mean step count | {ceil_f:.0f} | {ceil_f / TARGET:.2f}x |
 | (b) the parts timed alone, mean step count (an estimate: alone they cost more than in the loop) | {ceil_parts:.0f} | {ceil_parts / TARGET:.2f}x |
 | (c) measured env | {measured:.0f} | {measured / TARGET:.3f}x |
+| (d) a split scheme: the two pulsing valves' own steps alone | {ceil_split:.0f} | {ceil_split / TARGET:.2f}x |
+
+(d): one valve alone (3 states, the chamber held at 3 bar, one pulse with a random switch-off
+instant) takes {vb['steps_mean']:.1f} steps per 5 ms on average ({vb['steps_max']} at most; failures {vb['failures']})
+at {vb['per_lane_iteration_s'] * us:.2f} us per lane and step at batch {args.batch}: about as many steps as the whole
+plant, so the valve transient itself sets the step count. A scheme that integrated the valve
+blocks apart from the chamber/piston block would pay at least this for the two valves that
+switch in each interval, before the chamber/piston block, the coupling and the lockstep waste.
 
 The reset costs {100 * payload['reset_share']:.1f} % of an env step. (a) and (b) leave out the lockstep
 waste (slowest lane / mean = {n_slow / n_mean:.2f}), the step-size control, the saving and the set-up;

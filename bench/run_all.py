@@ -205,7 +205,10 @@ def summary(runs: list[dict]) -> str:
               f"{1e6 * eb['measured_per_lane_iteration_s']:.1f} us; the reset {100 * eb['reset_share']:.1f} % of a step. "
               f"Env {eb['measured_env_steps_per_s']:.0f} env steps/s; ceiling from the evaluations alone "
               f"{eb['ceiling_vector_field']:.0f}; the target {eb['target']:.0e} leaves "
-              f"{1e6 * eb['target_budget_per_step_s']:.2f} us per solver step and lane.", ""]  # fmt: skip
+              f"{1e6 * eb['target_budget_per_step_s']:.2f} us per solver step and lane."
+              + (f" One valve's pulse alone takes {eb['valve_block']['steps_mean']:.1f} steps per 5 ms; a scheme that split "
+                 f"off the valve blocks is capped at {eb['ceiling_split_valves']:.0f} env steps/s by the two pulsing valves' "
+                 "own steps alone." if "valve_block" in eb else ""), ""]  # fmt: skip
     # compile
     if ct:
         L += ["## Compile time (`compile_time.json`)", "", "| entry point | first call [s] | compile estimate [s] |", "|---|---|---|"]
