@@ -1,10 +1,11 @@
 """Where the time of the M0 env goes, and the ceiling it puts on ClutchM0-v0's throughput.
 
-    python bench/m0_env_bound.py [--batch 1024] [--steps 5]
+    python bench/m0_env_bound.py [--batch 1024] [--steps 10]
 
 The issue's target is >= 1e4 env steps/s for ``epcjax/ClutchM0-v0`` at batch 1024 on this
 CPU. This benchmark measures, side by side in one process and on the env's own plant (the
-metered M0, 20 states, with each lane's domain-randomised parameters as traced values):
+metered M0, 20 states; in the env pieces and the step parts each lane's domain-randomised
+parameters are traced arguments, as in the env):
 
 1. **The env's pieces**: ``jax.vmap(core.step)`` (transition + auto-reset),
    ``jax.vmap(core.transition)`` alone and ``jax.vmap(core.reset)`` alone, each as a
@@ -17,13 +18,14 @@ metered M0, 20 states, with each lane's domain-randomised parameters as traced v
    finite-difference Jacobian (1 + n_colours evaluations in one batched call), the inverse of
    W (20 x 20) and one W^-1 matvec. (Timed alone; inside the solver's loop XLA fuses and
    overlaps some of them, so their sum can exceed the measured cost of a loop iteration.)
-3. **Ceilings** on env steps/s: (a) the vector-field evaluations of a step alone (the FD
-   Jacobian's and the s - 1 further stages') at the mean step count, i.e. free linear algebra,
-   no lockstep waste, no set-up: an upper bound for any scheme that takes these steps with these
-   evaluations; (b) the sum of the parts timed alone at the mean step count (an estimate, not
-   a bound: see 2.); against (c) the measured env; and (d) for a scheme that split the
-   valve blocks from the chamber/piston block: the steps of one valve's transient alone (3
-   states, one pulse per 5 ms) for the two valves that switch in each interval. And the budget the target leaves per solver step and lane.
+3. **Estimated ceilings** on env steps/s, each from the parts timed alone (so estimates, not
+   strict bounds: see 2.): (a) the vector-field evaluations of a step alone (the FD Jacobian's
+   and the s - 1 further stages') at the mean step count, i.e. free linear algebra, no lockstep
+   waste, no set-up; (b) the sum of the parts at the mean step count; against (c) the measured
+   env; and (d) for a scheme that split the valve blocks from the chamber/piston block: the
+   steps of one valve's transient alone (3 states, one pulse per 5 ms; the small and the big
+   load valve) for the two valves that switch in each interval. And the budget the target
+   leaves per solver step and lane.
 
 Writes bench/results/m0_env_bound.json and .md.
 """
@@ -121,9 +123,9 @@ def part_costs(core: ClutchCore, params, batch: int, iters: int, rounds: int) ->
 
     def loop(one):
         @jax.jit
-        def run(z):
+        def run(z, plant_p):
             def body(_, zz):
-                return zz + 1e-300 * jax.vmap(one)(st.plant, duty, zz)
+                return zz + 1e-300 * jax.vmap(one)(plant_p, duty, zz)
 
             return jax.lax.fori_loop(0, iters, body, z)
 
@@ -143,33 +145,35 @@ def part_costs(core: ClutchCore, params, batch: int, iters: int, rounds: int) ->
     Wi = jax.random.normal(jax.random.PRNGKey(4), (batch, z0.shape[1], z0.shape[1]))
 
     @jax.jit
-    def matvec(z):
+    def matvec(z, plant_p):
         def body(_, zz):
             return zz + 1e-300 * jnp.einsum("bij,bj->bi", Wi, zz)
 
         return jax.lax.fori_loop(0, iters, body, z)
 
     fns = {"vector_field": loop(vf), "fd_jacobian": loop(jac), "inverse": loop(inv), "matvec": matvec}
-    tm = _wp.interleaved({k: (lambda f=f: jax.block_until_ready(f(z0))) for k, f in fns.items()}, rounds=rounds)
+    tm = _wp.interleaved({k: (lambda f=f: jax.block_until_ready(f(z0, st.plant))) for k, f in fns.items()}, rounds=rounds)
     out = {k: v["median_s"] / (iters * batch) for k, v in tm.items()}
     out["n_colors"] = int(sparsity.n_colors)
     out["n_states"] = int(z0.shape[1])
     return out
 
 
-def valve_block(params, batch: int, rounds: int) -> dict:
-    """One valve alone (the small load valve's i, v, x; 3 states), one PWM pulse per 5 ms with a
-    uniform random switch-off instant in [0.2, 5] ms, the chamber held at 3 bar: the solver
-    steps of its transient and the per-lane cost of a step, vmapped over ``batch`` pulses at the
-    env's solver and tolerance. What a scheme that integrated each valve block apart from the
-    chamber/piston block (multirate, waveform relaxation) would at least pay per valve."""
+def valve_block(params, batch: int, rounds: int, which: int = 0) -> dict:
+    """One valve alone (load valve ``which``: 0 small, 1 big; its i, v, x, 3 states), one PWM
+    pulse per 5 ms with a uniform random switch-off instant in [0.2, 5] ms, the chamber held at
+    3 bar, nominal parameters (compile-time constants): the solver steps of its transient and
+    the per-lane cost of a step, vmapped over ``batch`` pulses, with the env's solver (FD
+    Jacobian) and tolerance on the 3-state error norm. An estimate of what a scheme that
+    integrated each valve block apart from the chamber/piston block (multirate, waveform
+    relaxation) would pay per valve with these steps."""
     from epcjax.models.m0 import _four_valves
     from epcjax.params import default_params
     from epcjax.physics import power_stage
     from epcjax.physics import valve as pv
 
     p = default_params("m0")
-    sl = jax.tree_util.tree_map(lambda a: a[..., 0], _four_valves(p))
+    sl = jax.tree_util.tree_map(lambda a: a[..., which], _four_valves(p))
     d, c, sm = p.disturbances, p.constants, params.smoothing
     scale = jnp.array([1.0, 1.0, 1e-3])  # M0's state scale of (i, v, x)
     cfg = params.config
@@ -194,7 +198,7 @@ def valve_block(params, batch: int, rounds: int) -> dict:
         return res.num_steps, res.result
 
     run = jax.jit(jax.vmap(one))
-    t_off = jax.random.uniform(jax.random.PRNGKey(5), (batch,), minval=0.2e-3, maxval=TS)
+    t_off = jax.random.uniform(jax.random.PRNGKey(5 + which), (batch,), minval=0.2e-3, maxval=TS)
     n, code = jax.block_until_ready(run(t_off))
     n = np.asarray(n)
     tm = _wp.interleaved({"valve": lambda: jax.block_until_ready(run(t_off))}, rounds=rounds)["valve"]
@@ -217,8 +221,8 @@ def main(argv=None) -> dict:
     parts = part_costs(core, params, args.batch, args.iters, args.rounds)
     print({k: f"{v:.3g}" for k, v in parts.items()}, flush=True)
     print(f"one valve alone at batch {args.batch} ...", flush=True)
-    vb = valve_block(params, args.batch, args.rounds)
-    print(vb, flush=True)
+    vbs = [valve_block(params, args.batch, args.rounds, which) for which in (0, 1)]
+    print(vbs, flush=True)
     print(f"env at batch {args.batch}, {args.steps} steps ...", flush=True)
     env = env_pieces(core, params, args.batch, args.steps, args.rounds)
     evals = 1 + parts["n_colors"] + (s - 1)
@@ -234,13 +238,15 @@ def main(argv=None) -> dict:
     budget = 1.0 / (TARGET * n_mean)  # s per solver step and lane that the target leaves
     # a split scheme pays at least the transients of the valves that switch: under uniform random
     # duties the two valves of the direction kept by the IC1 projection pulse in every interval
-    ceil_split = 1.0 / (2 * vb["steps_mean"] * vb["per_lane_iteration_s"])
+    cost_split = sum(v["steps_mean"] * v["per_lane_iteration_s"] for v in vbs)  # one small + one big valve
+    ceil_split = 1.0 / cost_split
     payload = dict(machine=machine(), batch=args.batch, env_steps=args.steps, solver=params.config.solver,
                    rtol=float(params.config.rtol), stages=s, evals_per_step=evals, parts=parts, env=env,
                    per_step_vector_field_s=per_step_f, per_step_parts_s=per_step_parts,
                    measured_per_lane_iteration_s=per_iter, ceiling_vector_field=ceil_f, ceiling_parts=ceil_parts,
                    measured_env_steps_per_s=measured, target=TARGET, target_budget_per_step_s=budget,
-                   valve_block=vb, ceiling_split_valves=ceil_split,
+                   valve_blocks=dict(small=vbs[0], big=vbs[1]), estimate_split_valves=ceil_split,
+                   iters=args.iters, rounds=args.rounds,
                    reset_share=env["reset"]["median_s"] / env["step"]["median_s"])  # fmt: skip
     us = 1e6
     table = f"""# Where the M0 env's time goes (bench/m0_env_bound.py)
@@ -271,25 +277,28 @@ Solver steps per env step: {n_mean:.1f} on average, {n_slow:.1f} for the slowest
 
 | ceiling on env steps/s at batch {args.batch} | env steps/s | vs target {TARGET:.0e} |
 |---|---|---|
-| (a) vector field alone, mean step count | {ceil_f:.0f} | {ceil_f / TARGET:.2f}x |
-| (b) the parts timed alone, mean step count (an estimate: alone they cost more than in the loop) | {ceil_parts:.0f} | {ceil_parts / TARGET:.2f}x |
+| (a) estimate: the vector-field evaluations alone, mean step count | {ceil_f:.0f} | {ceil_f / TARGET:.2f}x |
+| (b) estimate: the parts timed alone, mean step count (alone they may cost more than in the loop) | {ceil_parts:.0f} | {ceil_parts / TARGET:.2f}x |
 | (c) measured env | {measured:.0f} | {measured / TARGET:.3f}x |
-| (d) a split scheme: the two pulsing valves' own steps alone | {ceil_split:.0f} | {ceil_split / TARGET:.2f}x |
+| (d) estimate for a split scheme: the two pulsing valves' own steps alone | {ceil_split:.0f} | {ceil_split / TARGET:.2f}x |
 
 (d): one valve alone (3 states, the chamber held at 3 bar, one pulse with a random switch-off
-instant) takes {vb['steps_mean']:.1f} steps per 5 ms on average ({vb['steps_max']} at most; failures {vb['failures']})
-at {vb['per_lane_iteration_s'] * us:.2f} us per lane and step at batch {args.batch}: about as many steps as the whole
-plant, so the valve transient itself sets the step count. A scheme that integrated the valve
-blocks apart from the chamber/piston block would pay at least this for the two valves that
-switch in each interval, before the chamber/piston block, the coupling and the lockstep waste.
+instant) takes {vbs[0]['steps_mean']:.1f} (small) / {vbs[1]['steps_mean']:.1f} (big) steps per 5 ms on average
+({vbs[0]['steps_max']} / {vbs[1]['steps_max']} at most; failures {vbs[0]['failures'] + vbs[1]['failures']}) at {vbs[0]['per_lane_iteration_s'] * us:.2f} / {vbs[1]['per_lane_iteration_s'] * us:.2f} us per lane and step
+at batch {args.batch}, against {n_mean:.1f} for the whole plant: the valve transients set the step count.
+A scheme that integrated the valve blocks apart from the chamber/piston block would pay this
+for the two valves that switch in each interval (one small, one big), before the chamber/piston
+block, the coupling and the lockstep waste. An estimate, not a bound: it assumes the env's
+Rodas5P with an FD Jacobian at the same tolerance, on a 3-state error norm (in the 20-state
+norm the valve errors are diluted); an analytic 3 x 3 Jacobian or another method could be cheaper.
 
 The reset costs {100 * payload['reset_share']:.1f} % of an env step. (a) and (b) leave out the lockstep
 waste (slowest lane / mean = {n_slow / n_mean:.2f}), the step-size control, the saving and the set-up;
-(a) also the linear algebra. With ~{n_mean:.0f} steps per 5 ms the target leaves {budget * us:.2f} us per
-solver step and lane, {budget / parts['vector_field']:.1f}x the cost of one vector-field evaluation
-({parts['vector_field'] * us:.2f} us): out of reach on this CPU for any scheme that resolves the valve
-transients with these steps, whatever its linear algebra. It needs fewer steps per interval or a
-much cheaper right-hand side.
+(a) also the linear algebra; both use the costs of the parts timed alone. With ~{n_mean:.0f} steps per
+5 ms the target leaves {budget * us:.2f} us per solver step and lane, {budget / parts['vector_field']:.1f}x the cost of one
+vector-field evaluation ({parts['vector_field'] * us:.2f} us), against {per_step_f * us:.1f} us for the {evals} evaluations of a
+Rodas5P step ({per_step_f / budget:.0f}x over): out of reach on this CPU with steps of this kind; a scheme
+would need steps of about one evaluation each, or far fewer steps per interval.
 """
     write("m0_env_bound", payload, table)
     return payload

@@ -183,7 +183,7 @@ def summary(runs: list[dict]) -> str:
                 if judged is not best:
                     txt += f"; best configuration {best['env_steps_per_s']:.3g} ({best['core']})"
                 if model == "m0" and eb:
-                    txt += (f"; ceiling from the vector-field evaluations alone {eb['ceiling_vector_field']:.3g} at batch "
+                    txt += (f"; estimated ceiling from the vector-field evaluations alone {eb['ceiling_vector_field']:.3g} at batch "
                             f"{eb['batch']} (m0_env_bound.md: {eb['env']['solver_steps_mean']:.0f} solver steps per env step, "
                             f"the target leaves {1e6 * eb['target_budget_per_step_s']:.2f} us per step and lane, one "
                             f"evaluation costs {1e6 * eb['parts']['vector_field']:.2f} us)")
@@ -203,12 +203,13 @@ def summary(runs: list[dict]) -> str:
               f"{1e6 * pt['vector_field']:.2f} us, the {eb['evals_per_step']} evaluations of a step "
               f"{1e6 * eb['per_step_vector_field_s']:.1f} us, a measured loop iteration "
               f"{1e6 * eb['measured_per_lane_iteration_s']:.1f} us; the reset {100 * eb['reset_share']:.1f} % of a step. "
-              f"Env {eb['measured_env_steps_per_s']:.0f} env steps/s; ceiling from the evaluations alone "
+              f"Env {eb['measured_env_steps_per_s']:.0f} env steps/s; estimated ceiling from the evaluations alone "
               f"{eb['ceiling_vector_field']:.0f}; the target {eb['target']:.0e} leaves "
               f"{1e6 * eb['target_budget_per_step_s']:.2f} us per solver step and lane."
-              + (f" One valve's pulse alone takes {eb['valve_block']['steps_mean']:.1f} steps per 5 ms; a scheme that split "
-                 f"off the valve blocks is capped at {eb['ceiling_split_valves']:.0f} env steps/s by the two pulsing valves' "
-                 "own steps alone." if "valve_block" in eb else ""), ""]  # fmt: skip
+              + (f" One valve's pulse alone takes {eb['valve_blocks']['small']['steps_mean']:.1f} (small) / "
+                 f"{eb['valve_blocks']['big']['steps_mean']:.1f} (big) steps per 5 ms; estimate for a scheme that split off "
+                 f"the valve blocks, from the two pulsing valves' own steps alone: {eb['estimate_split_valves']:.2g} env steps/s."
+                 if "valve_blocks" in eb else ""), ""]  # fmt: skip
     # compile
     if ct:
         L += ["## Compile time (`compile_time.json`)", "", "| entry point | first call [s] | compile estimate [s] |", "|---|---|---|"]

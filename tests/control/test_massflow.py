@@ -151,9 +151,9 @@ def test_accumulated_pulses_conserve_the_demanded_mass(steps, fraction):
         # XLA on CPU flushes subnormals to zero (found by hypothesis: m = 2.2e-313 kg did not fire
         # at fraction 0), so a subnormal m counts as 0 here
         m_xla = m if abs(m) >= np.finfo(float).tiny else 0.0
-        # at the threshold itself (within rounding: XLA and numpy may round m and thr apart by
-        # an ulp) either decision is right
-        at_threshold = abs(abs(m_xla) - thr) <= 1e-12 * max(thr, abs(m_xla))
+        # at the threshold itself, within the rounding of m = debt + sigma T and of thr (XLA and
+        # numpy may round them apart by a few ulps of their operands), either decision is right
+        at_threshold = abs(abs(m_xla) - thr) <= 8 * np.finfo(float).eps * max(abs(debt), abs(sigma * T), thr)
         assert (s_cmd != 0.0) == (abs(m_xla) > thr) or m_xla == 0.0 or at_threshold
         assert abs(d_new) <= max(thr, abs(debt)) * (1 + 1e-9) + 1e-20
         thr_max = max(thr_max, thr)
