@@ -3,8 +3,8 @@
     python bench/run_all.py [--quick | --full] [--skip NAME ...] [--summary-only]
 
 Runs, one after another in fresh processes (so that no two compete for the CPU): bench/solve.py
-(if present), work_precision.py, throughput.py, gradients.py, compile_time.py, m0_env_bound.py;
-each writes
+(if present), work_precision.py, throughput.py, gradients.py, compile_time.py, m0_env_bound.py,
+split_scheme.py; each writes
 bench/results/<name>.json and .md. Then SUMMARY.md: the machine, the key numbers (medians,
 ratios) and each target of the issue marked met or not met. The default is a reduced form
 sized for the shared 2-core machine (M0 work precision on 1e-4..1e-8 with five methods, M0
@@ -39,6 +39,7 @@ BENCHES = {
     "gradients": ["--rounds", "3"],
     "compile_time": ["--only", "M0 (default", "old default", "M1 (Rodas5P)", "M2, diffrax Tsit5", "jacfwd", "grad"],
     "m0_env_bound": ["--batch", "1024", "--steps", "10", "--iters", "50", "--rounds", "3"],
+    "split_scheme": ["--batch", "1024", "--sweeps", "1", "--rounds", "3"],
 }
 FULL = {name: [] for name in BENCHES}
 QUICK = {
@@ -48,6 +49,7 @@ QUICK = {
     "gradients": ["--rounds", "2"],
     "compile_time": ["--only", "default", "old default"],
     "m0_env_bound": ["--batch", "64", "--steps", "3", "--iters", "20", "--rounds", "2"],
+    "split_scheme": ["--batch", "64", "--sweeps", "1", "--rounds", "2"],
 }
 
 
@@ -73,8 +75,8 @@ def _fmt(v, nd=3):
 
 
 def summary(runs: list[dict]) -> str:
-    wp, tp, gr, ct, sv, eb = (_load(n) for n in ("work_precision", "throughput", "gradients", "compile_time", "solve",
-                                                 "m0_env_bound"))
+    wp, tp, gr, ct, sv, eb, ss = (_load(n) for n in ("work_precision", "throughput", "gradients", "compile_time", "solve",
+                                                     "m0_env_bound", "split_scheme"))
     mach = next((d["machine"] for d in (wp, tp, gr, ct, sv) if d), {})
     L = ["# Benchmark summary (issue 6)", "",
          f"Machine: {mach.get('cpu')}, {mach.get('cores')} cores **shared with other engineers' jobs** (1-min load "
@@ -210,6 +212,15 @@ def summary(runs: list[dict]) -> str:
                  f"{eb['valve_blocks']['big']['steps_mean']:.1f} (big) steps per 5 ms; estimate for a scheme that split off "
                  f"the valve blocks, from the two pulsing valves' own steps alone: {eb['estimate_split_valves']:.2g} env steps/s."
                  if "valve_blocks" in eb else ""), ""]  # fmt: skip
+    if ss and ss.get("rows"):
+        base = ss["rows"][0]
+        L += ["Split-scheme prototype (`split_scheme.json`, valve blocks apart from the chamber/piston block, one 5 ms "
+              f"interval, batch {ss['batch']}, bare plant):", ""]
+        for r in ss["rows"]:
+            L.append(f"- {r['scheme']}: {r['plant_steps_per_s']:.0f} plant steps/s "
+                     f"({r['plant_steps_per_s'] / base['plant_steps_per_s']:.2f}x), max / RMS scaled error "
+                     f"{r['max_scaled_error']:.1e} / {r['rms_scaled_error']:.1e}, failures {r['failures']}")
+        L.append("")
     # compile
     if ct:
         L += ["## Compile time (`compile_time.json`)", "", "| entry point | first call [s] | compile estimate [s] |", "|---|---|---|"]
