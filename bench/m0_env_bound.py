@@ -49,7 +49,10 @@ from envs.core import TS, ClutchCore  # noqa: E402
 
 from epcjax import _hotpath, _rosenbrock  # noqa: E402
 from epcjax.control.loop import Metered  # noqa: E402
+from epcjax.inputs import DutySchedule  # noqa: E402
+from epcjax.models.m0 import _four_valves  # noqa: E402
 from epcjax.solve import ROSENBROCK  # noqa: E402
+from split_scheme import valve_field  # noqa: E402
 
 TARGET = 1e4  # env steps/s at batch 1024 (issue 6)
 
@@ -114,8 +117,6 @@ def part_costs(core: ClutchCore, params, batch: int, iters: int, rounds: int) ->
 
     def f_of(plant_p, d):
         fast = _hotpath.prepare_model(Metered(core.plant_model(plant_p, params.smoothing)))
-        from epcjax.inputs import DutySchedule
-
         u = DutySchedule.constant(d, allow_ic1=True)
         return lambda t, z: fast.vector_field(t, z * scale, u(t, z * scale, fast)) / scale
 
@@ -167,15 +168,8 @@ def valve_block(params, batch: int, rounds: int, which: int = 0) -> dict:
     Jacobian) and tolerance on the 3-state error norm. An estimate of what a scheme that
     integrated each valve block apart from the chamber/piston block (multirate, waveform
     relaxation) would pay per valve with these steps."""
-    from epcjax.models.m0 import _four_valves
-    from epcjax.params import default_params
-    from epcjax.physics import power_stage
-    from epcjax.physics import valve as pv
-
-    p = default_params("m0")
-    sl = jax.tree_util.tree_map(lambda a: a[..., which], _four_valves(p))
-    d, c, sm = p.disturbances, p.constants, params.smoothing
-    scale = jnp.array([1.0, 1.0, 1e-3])  # M0's state scale of (i, v, x)
+    p = params.plant
+    vj = jax.tree_util.tree_map(lambda a: a[..., which], _four_valves(p))
     cfg = params.config
     p_ch = 3e5
 
@@ -184,9 +178,7 @@ def valve_block(params, batch: int, rounds: int, which: int = 0) -> dict:
             md = jnp.where(t_start < t_off, 1.0, 0.0)  # the input held on the step (PWM on, then off)
 
             def f(t, z):
-                i, v, x = z * scale
-                u = power_stage.terminal_voltage(md, i, d.U_sup, p.power_stage, sm)  # (2.43)
-                return pv.valve_rates(i, v, x, md, d.U_sup, d.p_sup, p_ch, u, sl, c.mu0, sm) / scale
+                return valve_field(z, md, p.disturbances.p_sup, p_ch, vj, p, params.smoothing)
 
             return f
 

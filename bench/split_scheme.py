@@ -50,6 +50,16 @@ from epcjax.physics import valve as pv  # noqa: E402
 from epcjax.solve import ROSENBROCK  # noqa: E402
 
 TOL = 1e-4  # the env's M0 tolerance (envs.core.fast_config)
+VSCALE = jnp.asarray(np.asarray(epcjax.make_model("m0").state_scale)[:3])  # M0's scale of (i, v, x)
+
+
+def valve_field(z, md, p_in, p_out, valve, params, sm):
+    """d(i, v, x)/dt of one valve alone, on M0's scaled states ``z`` = (i, v, x) / VSCALE: the
+    valve rows of M0 (2.51)-(2.62) with the power stage (2.43) and given port pressures [Pa]."""
+    i, v, x = z * VSCALE
+    d = params.disturbances
+    u = power_stage.terminal_voltage(md, i, d.U_sup, params.power_stage, sm)  # (2.43)
+    return pv.valve_rates(i, v, x, md, d.U_sup, p_in, p_out, u, valve, params.constants.mu0, sm) / VSCALE
 
 
 def start_states(batch: int):
@@ -70,12 +80,10 @@ def start_states(batch: int):
         return jax.lax.scan(body, st, jax.random.split(key, 10))[0]
 
     st = warm(st, jax.random.PRNGKey(1))
-    p = core.default_params().plant
+    # the env's own decoding of "duty" actions: IC1 projection, 1 us on-time resolution
     a = jax.random.uniform(jax.random.PRNGKey(7), (batch, 4))
-    load = a[:, 0] * p.small.A_eff + a[:, 1] * p.big.A_eff
-    exh = a[:, 2] * p.small.A_eff + a[:, 3] * p.big.A_eff
-    duty = jnp.where((load >= exh)[:, None], a * jnp.array([1.0, 1, 0, 0]), a * jnp.array([0.0, 0, 1, 1]))
-    return st.y[:, :16], jnp.round(duty * TS / 1e-6) * 1e-6
+    cmd = jax.vmap(lambda aa: core.decode_action(aa, {}, params.plant)[1])(a)
+    return st.y[:, :16], cmd.t_off * cmd.on
 
 
 def make(model, grid: int):
@@ -83,7 +91,7 @@ def make(model, grid: int):
     d, c, sm = p.disturbances, p.constants, model.smoothing
     valves = _four_valves(p)
     scale = np.asarray(model.state_scale)
-    vscale, cscale = jnp.asarray(scale[:3]), jnp.asarray(scale[12:])
+    cscale = jnp.asarray(scale[12:])
     tab = ROSENBROCK["rodas5p"]
     tg = jnp.linspace(0.0, TS, grid)
     opts = dict(rtol=TOL, atol=TOL, dt0=1e-6, pcoeff=0.0, icoeff=1.0, max_steps=4096, tableau=tab)
@@ -102,18 +110,16 @@ def make(model, grid: int):
             md = jnp.where(on & (t_start < t_off), 1.0, 0.0)  # PWM on from 0 to t_off, held per step
 
             def f(t, z):
-                i, v, x = z * vscale
                 pc = p_ch[0] if held else jnp.interp(t, tg, p_ch)
                 p_in = jnp.where(j < 2, d.p_sup, pc)  # load valves p_sup -> p_ch, exhaust p_ch -> p_amb
                 p_out = jnp.where(j < 2, pc, d.p_amb)
-                u = power_stage.terminal_voltage(md, i, d.U_sup, p.power_stage, sm)  # (2.43)
-                return pv.valve_rates(i, v, x, md, d.U_sup, p_in, p_out, u, vj, c.mu0, sm) / vscale  # (2.51)-(2.62)
+                return valve_field(z, md, p_in, p_out, vj, p, sm)
 
             return f
 
         jumps = jnp.array([jnp.where(on, t_off, 10.0 * TS)])
-        res = _rosenbrock.integrate(step_rhs, yv0 / vscale, 0.0, TS, tg, jumps, autonomous=False, **opts)
-        return res.ys * vscale, res.z_final * vscale, res.num_steps, res.result
+        res = _rosenbrock.integrate(step_rhs, yv0 / VSCALE, 0.0, TS, tg, jumps, autonomous=False, **opts)
+        return res.ys * VSCALE, res.z_final * VSCALE, res.num_steps, res.result
 
     def hermite(t, X, V):
         h = tg[1] - tg[0]
@@ -166,7 +172,7 @@ def main(argv=None) -> dict:
     scale = np.asarray(model.state_scale)
     y0, t_off = start_states(args.batch)
     mono, split = make(model, args.grid)
-    y_ref, n_ref, c_ref = jax.jit(jax.vmap(lambda y, t: mono(y, t, 1e-9)))(y0, t_off)
+    y_ref, _, c_ref = jax.jit(jax.vmap(lambda y, t: mono(y, t, 1e-9)))(y0, t_off)
     y_ref = np.asarray(y_ref)
     fns = {"monolithic": jax.jit(jax.vmap(lambda y, t: mono(y, t, TOL)))}
     for s in args.sweeps:
@@ -188,9 +194,10 @@ def main(argv=None) -> dict:
         rows.append(row)
         print(row, flush=True)
     base = rows[0]["plant_steps_per_s"]
+    mach = machine()
     lines = [
         "# A split scheme for M0's 5 ms steps (bench/split_scheme.py, a prototype)", "",
-        f"Machine: {machine()['cpu']}, {machine()['cores']} cores, load {machine()['load_avg_1min']}, {machine()['date']}.",
+        f"Machine: {mach['cpu']}, {mach['cores']} cores, load {mach['load_avg_1min']}, {mach['date']}.",
         f"Batch {args.batch} lanes, one 5 ms interval of random IC1-projected duties from env states; Rodas5P at "
         f"rtol = atol = {TOL:g} in every block; valve strokes saved on {args.grid} points; errors against the monolithic "
         f"solve at 1e-9 (scaled by M0's state scale); medians of {args.rounds} interleaved rounds.", "",
@@ -204,7 +211,7 @@ def main(argv=None) -> dict:
         ch = ", ".join(f"{v:.1e}" for v in r["max_error_chamber"])
         lines.append(f"| {r['scheme']} | {r['plant_steps_per_s']:.0f} | {r['plant_steps_per_s'] / base:.2f}x | {steps} | "
                      f"{r['max_scaled_error']:.1e} | {r['rms_scaled_error']:.1e} | {ch} | {r['failures']} |")  # fmt: skip
-    payload = dict(machine=machine(), batch=args.batch, grid=args.grid, tol=TOL, rows=rows,
+    payload = dict(machine=mach, batch=args.batch, grid=args.grid, tol=TOL, rows=rows,
                    reference_failures=int(np.sum(np.asarray(c_ref) != 0)))  # fmt: skip
     write("split_scheme", payload, "\n".join(lines) + "\n")
     return payload
