@@ -50,9 +50,8 @@ from envs.core import TS, ClutchCore  # noqa: E402
 from epcjax import _hotpath, _rosenbrock  # noqa: E402
 from epcjax.control.loop import Metered  # noqa: E402
 from epcjax.inputs import DutySchedule  # noqa: E402
-from epcjax.models.m0 import _four_valves  # noqa: E402
+from epcjax.models.m0 import M0  # noqa: E402
 from epcjax.solve import ROSENBROCK  # noqa: E402
-from split_scheme import valve_field  # noqa: E402
 
 TARGET = 1e4  # env steps/s at batch 1024 (issue 6)
 
@@ -169,7 +168,8 @@ def valve_block(params, batch: int, rounds: int, which: int = 0) -> dict:
     integrated each valve block apart from the chamber/piston block (multirate, waveform
     relaxation) would pay per valve with these steps."""
     p = params.plant
-    vj = jax.tree_util.tree_map(lambda a: a[..., which], _four_valves(p))
+    model = M0(params=p, smoothing=params.smoothing)
+    vscale = jnp.asarray(np.asarray(M0.state_scale)[:3])  # M0's scale of (i, v, x)
     cfg = params.config
     p_ch = 3e5
 
@@ -178,7 +178,7 @@ def valve_block(params, batch: int, rounds: int, which: int = 0) -> dict:
             md = jnp.where(t_start < t_off, 1.0, 0.0)  # the input held on the step (PWM on, then off)
 
             def f(t, z):
-                return valve_field(z, md, p.disturbances.p_sup, p_ch, vj, p, params.smoothing)
+                return model.valve_block_rates(which, z * vscale, md, p_ch) / vscale  # p_sup -> p_ch
 
             return f
 
@@ -205,7 +205,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--iters", type=int, default=200, help="iterations per timed part loop")
     ap.add_argument("--rounds", type=int, default=3)
     args = ap.parse_args(argv)
-    core = ClutchCore(model="m0")
+    core = ClutchCore(model="m0", integrator="adaptive")  # the monolithic solve's ceiling
     params = core.default_params()
     tab = ROSENBROCK[params.config.solver]
     s = int(tab.A.shape[0])

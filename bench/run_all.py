@@ -39,7 +39,7 @@ BENCHES = {
     "gradients": ["--rounds", "3"],
     "compile_time": ["--only", "M0 (default", "old default", "M1 (Rodas5P)", "M2, diffrax Tsit5", "jacfwd", "grad"],
     "m0_env_bound": ["--batch", "1024", "--steps", "10", "--iters", "50", "--rounds", "3"],
-    "split_scheme": ["--batch", "1024", "--sweeps", "1", "--rounds", "3"],
+    "split_scheme": ["--batch", "1024", "--rounds", "3"],
 }
 FULL = {name: [] for name in BENCHES}
 QUICK = {
@@ -49,7 +49,7 @@ QUICK = {
     "gradients": ["--rounds", "2"],
     "compile_time": ["--only", "default", "old default"],
     "m0_env_bound": ["--batch", "64", "--steps", "3", "--iters", "20", "--rounds", "2"],
-    "split_scheme": ["--batch", "64", "--sweeps", "1", "--rounds", "2"],
+    "split_scheme": ["--batch", "64", "--rounds", "2", "--rollout-batch", "8", "--rollout-steps", "5"],
 }
 
 
@@ -185,7 +185,7 @@ def summary(runs: list[dict]) -> str:
                 if judged is not best:
                     txt += f"; best configuration {best['env_steps_per_s']:.3g} ({best['core']})"
                 if model == "m0" and eb:
-                    txt += (f"; estimated ceiling from the vector-field evaluations alone {eb['ceiling_vector_field']:.3g} at batch "
+                    txt += (f"; the monolithic solve's estimated ceiling from its vector-field evaluations alone {eb['ceiling_vector_field']:.3g} at batch "
                             f"{eb['batch']} (m0_env_bound.md: {eb['env']['solver_steps_mean']:.0f} solver steps per env step, "
                             f"the target leaves {1e6 * eb['target_budget_per_step_s']:.2f} us per step and lane, one "
                             f"evaluation costs {1e6 * eb['parts']['vector_field']:.2f} us)")
@@ -214,12 +214,18 @@ def summary(runs: list[dict]) -> str:
                  if "valve_blocks" in eb else ""), ""]  # fmt: skip
     if ss and ss.get("rows"):
         base = ss["rows"][0]
-        L += ["Split-scheme prototype (`split_scheme.json`, valve blocks apart from the chamber/piston block, one 5 ms "
-              f"interval, batch {ss['batch']}, bare plant):", ""]
+        L += ["## The split scheme (`split_scheme.json`, `epcjax.split`, the M0 env's default)", "",
+              f"One 5 ms interval of random duties, batch {ss['batch']}, bare plant, errors against the monolithic "
+              "solve at 1e-9:", ""]  # fmt: skip
         for r in ss["rows"]:
             L.append(f"- {r['scheme']}: {r['plant_steps_per_s']:.0f} plant steps/s "
                      f"({r['plant_steps_per_s'] / base['plant_steps_per_s']:.2f}x), max / RMS scaled error "
                      f"{r['max_scaled_error']:.1e} / {r['rms_scaled_error']:.1e}, failures {r['failures']}")
+        if ss.get("rollouts"):
+            L += ["", f"Env rollouts ({ss['rollout_steps']} steps, batch {ss['rollout_batch']}) against the adaptive env at 1e-9:", ""]
+            for r in ss["rollouts"]:
+                L.append(f"- {r['run']}: x_pst max {r['max_x_um']:.2f} um, p_ch max {r['max_p_pa']:.0f} Pa, "
+                         f"reward max {r['max_reward']:.1e}, failures {r['failures']}")
         L.append("")
     # compile
     if ct:

@@ -262,9 +262,10 @@ def env_section(payload: dict, args) -> list[str]:
     """Measure the vectorised env (issue 5's code) into ``payload["env"]``; its Markdown lines."""
     lines = []
     payload["env"] = []
-    # M2: the registered default (RK4 since 2026-12-17) and the adaptive Tsit5 it replaced
+    # M2: the registered default (RK4 since 2026-12-17) and the adaptive Tsit5 it replaced; M0: the
+    # default split scheme (since 2026-12-18) and the monolithic adaptive solve it replaced
     for model, kw, n in (("m2", {"action": "sigma"}, args.gym_steps), ("m2", {"action": "sigma", "integrator": "adaptive"}, args.gym_steps),
-                         ("m0", {}, args.gym_m0_steps)):  # fmt: skip
+                         ("m0", {}, args.gym_m0_steps), ("m0", {"integrator": "adaptive"}, args.gym_m0_steps)):  # fmt: skip
         if model not in args.models:
             continue
         try:

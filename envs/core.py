@@ -81,6 +81,7 @@ from jaxtyping import Array, Float, Int, PRNGKeyArray
 import epcjax  # noqa: F401  (float64)
 from epcjax.control.base import X100, flow_limits
 from epcjax.control.loop import Metered, ValveCommand, plant_step, rest_state
+from epcjax.split import split_interval
 from epcjax.control.massflow import COMBINATIONS
 from epcjax.control.sequences import N_SEGMENTS, Reference, engagement_test, step_test
 from epcjax.inputs import DutySchedule, MassFlowSchedule
@@ -290,8 +291,14 @@ class ClutchCore(eqx.Module):
         n_preview: reference samples in the observation (current one included) [-].
         preview_stride: spacing of the preview samples in control intervals [-].
         currents: append the four valve currents to the observation (M0; zeros otherwise).
-        integrator: ``"auto"`` (the default: ``"rk4"`` on M2, ``"adaptive"`` on M1/M0),
-            ``"adaptive"`` (`plant_step`: Tsit5 at 1e-8 on M2, Rodas5P on M1/M0) or ``"rk4"`` (M2
+        integrator: ``"auto"`` (the default: ``"rk4"`` on M2, ``"split"`` on M0, ``"adaptive"``
+            on M1), ``"adaptive"`` (`plant_step`: Tsit5 at 1e-8 on M2, Rodas5P on M1/M0),
+            ``"split"`` (M0 only: `epcjax.split.split_interval`, the valve blocks integrated
+            apart from the chamber/piston block with ``params.config``'s solver and tolerances;
+            over 40-step rollouts ~10x more accurate in x_pst than the monolithic solve at the
+            same 1e-4 and 3.4x faster at batch 1024; ``info["solver_steps"]`` is then the
+            chamber block's steps plus the most any valve block took; docs/performance.md "The
+            split scheme in the env") or ``"rk4"`` (M2
             only: fixed-step classical RK4 with ``rk4_substeps`` per interval and the input held
             at its value at the interval's start; against the adaptive solve on 64 x 300 random
             actions: max |x_pst error| 7e-8 m (6.9e-6 of X100 = 10 mm), |p_ch error| 0.9 Pa, return
@@ -320,10 +327,12 @@ class ClutchCore(eqx.Module):
                              f"allowed: {ACTIONS[self.model]}")  # fmt: skip
         if self.n_preview < 1 or self.preview_stride < 1:
             raise ValueError(f"n_preview and preview_stride must be >= 1, got {self.n_preview}, {self.preview_stride}")
-        if self.integrator not in ("auto", "adaptive", "rk4"):
-            raise ValueError(f"integrator must be 'auto', 'adaptive' or 'rk4', got {self.integrator!r}")
+        if self.integrator not in ("auto", "adaptive", "rk4", "split"):
+            raise ValueError(f"integrator must be 'auto', 'adaptive', 'rk4' or 'split', got {self.integrator!r}")
         if self.integrator == "rk4" and self.model != "m2":
             raise ValueError(f"integrator='rk4' is for the non-stiff M2 only (M0/M1 are stiff), got model {self.model!r}")
+        if self.integrator == "split" and self.model != "m0":
+            raise ValueError(f"integrator='split' splits M0's valve blocks off and is for M0 only, got model {self.model!r}")
         if self.n_sub < 1:
             raise ValueError(f"n_sub must be >= 1, got {self.n_sub}")
         if self.rk4_substeps < 1:
@@ -335,9 +344,9 @@ class ClutchCore(eqx.Module):
 
     @property
     def integrator_kind(self) -> str:
-        """``"rk4"`` or ``"adaptive"``: what ``integrator`` resolves to for this model."""
+        """``"rk4"``, ``"split"`` or ``"adaptive"``: what ``integrator`` resolves to for this model."""
         if self.integrator == "auto":
-            return "rk4" if self.model == "m2" else "adaptive"
+            return {"m2": "rk4", "m0": "split"}.get(self.model, "adaptive")
         return self.integrator
 
     # --- spaces ---------------------------------------------------------------------------
@@ -544,7 +553,11 @@ class ClutchCore(eqx.Module):
 
     # --- step -----------------------------------------------------------------------------
 
-    def _advance(self, metered: Metered, inputs, y, t0, params: EnvParams):
+    def _advance(self, metered: Metered, inputs, cmd: ValveCommand, y, t0, params: EnvParams):
+        if self.integrator_kind == "split":
+            y1, fine = split_interval(metered.inner, cmd.on, cmd.t_off, y, TS, config=params.config,
+                                      n_sub=self.n_sub, meters=True)  # fmt: skip
+            return y1, fine["result_code"], fine["num_steps"], fine["y"]
         if self.integrator_kind == "rk4":
             y1, code, n, ys = rk4_interval(metered, inputs, y, t0, TS, self.rk4_substeps, save=self.n_sub > 1)
             if self.n_sub == 1:
@@ -583,7 +596,7 @@ class ClutchCore(eqx.Module):
         action, debt = self._modulate(action, meas_now, state.flow_debt, params)
         sigma, cmd, duty, applied, ic1, bad = self.decode_action(action, meas_now, state.plant)
         inputs = self._inputs(sigma, cmd, duty, t0)
-        y1, code, n_steps, y_fine = self._advance(metered, inputs, state.y, t0, params)
+        y1, code, n_steps, y_fine = self._advance(metered, inputs, cmd, state.y, t0, params)
         failure = (code != 0) | ~jnp.all(jnp.isfinite(y1))
         y1 = jnp.where(failure, state.y, y1)
         # costs

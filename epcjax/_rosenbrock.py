@@ -344,7 +344,14 @@ def integrate(
             capped = (t_new > cap) & ~(lands & (nxt <= t1) & (t_end <= cap))
             t_new = jnp.where(capped, cap, t_new)
             lands = lands & ~capped
-            h = t_new - t
+            # A lane that has reached t1 still runs the body under vmap (its result is discarded
+            # by the batched while loop's select), with t_new = t: h = 0 would make W, the stage
+            # couplings C/h and the dense output infinite, and in reverse mode the select's zero
+            # cotangent times those infinities is NaN, poisoning the gradient of every lane that
+            # shares a parameter (found 2026-12-18: a vmapped jax.grad of two M0 solves whose
+            # lanes finished at different iterations was NaN). Such a lane takes a trial step of
+            # its last proposed size instead: finite, and discarded like before.
+            h = jnp.where(t_new > t, t_new - t, st.h)
             t_stop = jnp.where(lands & (nxt <= t1), jnp.nextafter(t_end, -jnp.inf), t_new)
             t_stop = jnp.maximum(t_stop, t)
         f = step_rhs(t, t_stop)

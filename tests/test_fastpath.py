@@ -236,6 +236,31 @@ def test_reverse_replays_the_steps():
     assert abs(g_rev / g_fwd - 1.0) < 1e-11, (g_rev, g_fwd)
 
 
+def test_vmapped_reverse_mode_with_lanes_finishing_apart():
+    """A vmapped reverse-mode gradient through lanes that need different step counts equals the
+    sum of the lanes' own gradients. Under vmap a finished lane keeps running the loop body (its
+    result discarded); with a zero step there, the select's zero cotangent met infinite
+    intermediates and the shared parameter's gradient was NaN (2026-12-18; `_rosenbrock.integrate`
+    now gives such a lane a finite trial step)."""
+    from epcjax import _rosenbrock as R
+
+    def loss(mu, amp):
+        def rhs(t_start, t_stop):
+            return lambda t, z: jnp.stack([z[1], mu * (1.0 - z[0] ** 2) * z[1] - z[0] + amp * jnp.sin(t)])
+
+        r = R.integrate(rhs, jnp.asarray([2.0, 0.0]), 0.0, 2.0, jnp.linspace(0.0, 2.0, 5), None, rtol=1e-8, atol=1e-8,
+                        dt0=1e-5, pcoeff=0.0, icoeff=1.0, max_steps=2000, kind="checkpointed")  # fmt: skip
+        return jnp.sum(r.ys[:, 0]), r.num_steps
+
+    amps = jnp.asarray([0.0, 3.0])
+    g_one = _jit(jax.vmap(jax.grad(lambda m, a: loss(m, a)[0]), in_axes=(None, 0)))(5.0, amps)
+    g_all = _jit(jax.grad(lambda m: jnp.sum(jax.vmap(lambda a: loss(m, a)[0])(amps))))(5.0)
+    steps = _jit(jax.vmap(lambda a: loss(5.0, a)[1]))(amps)
+    assert int(steps[0]) != int(steps[1])  # the lanes finish at different iterations
+    assert np.all(np.isfinite(np.asarray(g_one))) and np.isfinite(float(g_all))
+    assert abs(float(g_all) / float(jnp.sum(g_one)) - 1.0) < 1e-10
+
+
 def test_quantised_step_sizes():
     """`_quantise` rounds down to H_BITS significant bits, idempotent and within 2^(1-H_BITS)."""
     from epcjax import _rosenbrock as R

@@ -32,7 +32,10 @@ HELD_OUT_SEED = 90_000
 def m0_env(n_sub: int = 5):
     from envs.gym_env import build
 
-    return build("m0", action="flow", n_sub=n_sub)
+    # the monolithic adaptive solve, on which bench/results/rl's policy benchmark was recorded (the
+    # registered M0 default is the split scheme since 2026-12-18: the same physics within the
+    # solver tolerance, docs/performance.md "The split scheme"); pinned so those numbers reproduce
+    return build("m0", action="flow", n_sub=n_sub, integrator="adaptive")
 
 
 def load_policies(checkpoints: dict, core=None, params=None) -> dict:

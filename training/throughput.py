@@ -19,11 +19,12 @@ import numpy as np
 
 # (label, model, env keywords, batch sizes, scan length)
 SETTINGS = [
-    ("M2 sigma, RK4 (training)", "m2", dict(action="sigma", integrator="rk4"), (1, 16, 256, 4096), 100),
-    ("M2 sigma, Tsit5 adaptive (registered default)", "m2", dict(action="sigma"), (1, 256, 4096), 50),
+    ("M2 sigma, RK4 (training; the registered default since 2026-12-17)", "m2", dict(action="sigma", integrator="rk4"), (1, 16, 256, 4096), 100),
+    ("M2 sigma, Tsit5 adaptive", "m2", dict(action="sigma", integrator="adaptive"), (1, 256, 4096), 50),
     ("M1 flow, proportional, Rodas5P 4 fixed steps (PPO training)", "m1", "train", (1, 16, 256, 4096), 50),
     ("M1 duty PWM, Rodas5P adaptive (registered default)", "m1", dict(action="duty"), (1, 256, 1024), 20),
-    ("M0 duty PWM, Rodas5P adaptive (registered default)", "m0", dict(action="duty"), (1, 64, 256), 10),
+    ("M0 duty PWM, split scheme (registered default since 2026-12-18)", "m0", dict(action="duty"), (1, 64, 256), 10),
+    ("M0 duty PWM, Rodas5P adaptive (monolithic)", "m0", dict(action="duty", integrator="adaptive"), (1, 64, 256), 10),
 ]
 
 

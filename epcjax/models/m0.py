@@ -94,6 +94,12 @@ class M0(PlantModel):
         dvalves = valve.valve_rates(
             a["i"], a["v"], a["x"], md, d.U_sup, a["p_in"], a["p_out"], a["u_term"], a["valves"], c.mu0, sm
         )  # (2.51)-(2.62), shape (3, 4)
+        return jnp.concatenate([dvalves.T.reshape(-1), self._chamber_rates(a)])
+
+    def _chamber_rates(self, a):
+        """d(m_ch, p_ch, v_pst, x_pst)/dt (2.63)-(2.66) from `_algebraic`'s dict."""
+        p = self.params
+        d, c = p.disturbances, p.constants
         sigma = a["sigma"]
         sigma_in, sigma_out = sigma[0] + sigma[1], sigma[2] + sigma[3]
         dm = chamber.mass_rate(sigma_in, sigma_out)  # (2.63)
@@ -105,7 +111,46 @@ class M0(PlantModel):
         friction = self._friction(applied, F_c, a["v_pst"])  # Table 2.6
         dv_pst = piston.acceleration(applied, friction, p.piston)  # (2.65)
         dx_pst = a["v_pst"]  # (2.66)
-        return jnp.concatenate([dvalves.T.reshape(-1), jnp.stack([dm, dp, dv_pst, dx_pst])])
+        return jnp.stack([dm, dp, dv_pst, dx_pst])
+
+    # --- the blocks of the split scheme (`epcjax.split`) ------------------------------------
+    # M0 is four valve blocks coupled to the chamber/piston block only through p_ch (the pressure
+    # force on a closed valve, (2.39)) and the strokes x_j (the flow areas, Table 2.4). These two
+    # methods give each block's rows of `vector_field` from its own states and the coupling
+    # variables alone (tests/models/test_m0_blocks.py checks them against `vector_field`).
+
+    def valve_block_rates(self, k, z, md, p_ch):
+        """d(i, v, x)/dt [A/s, m/s^2, m/s] of valve ``k`` alone: rows 3k..3k+2 of `vector_field`.
+
+        Args:
+            k: valve index (0..3 for sl, bl, se, be; may be traced, e.g. under vmap).
+            z: (i [A], v [m/s], x [m]) of that valve.
+            md: its duty input [-].
+            p_ch: chamber pressure [Pa] (the load valves' outlet, the exhaust valves' inlet).
+        """
+        p, sm = self.params, self.smoothing
+        d = p.disturbances
+        vk = jax.tree_util.tree_map(lambda q: jnp.take(q, k, axis=-1), _four_valves(p))
+        i, v, x = z[0], z[1], z[2]
+        released = jnp.take(jnp.broadcast_to(self.mode.released, (4,)), k)
+        u_term = power_stage.terminal_voltage(md, i, d.U_sup, p.power_stage, sm, released)  # (2.43)
+        load = k < 2  # load valves p_sup -> p_ch, exhaust valves p_ch -> p_amb
+        p_in = jnp.where(load, d.p_sup, p_ch)
+        p_out = jnp.where(load, p_ch, d.p_amb)
+        return valve.valve_rates(i, v, x, md, d.U_sup, p_in, p_out, u_term, vk, p.constants.mu0, sm)  # (2.51)-(2.62)
+
+    def chamber_block_rates(self, x_v, yc):
+        """(d(m_ch, p_ch, v_pst, x_pst)/dt, sigma) of the chamber/piston block: rows 12..15 of
+        `vector_field` and the four valve mass flows sigma [kg/s] (2.67)-(2.68).
+
+        Args:
+            x_v: (4,) valve strokes [m] of sl, bl, se, be (they set the flow areas, Table 2.4).
+            yc: (m_ch [kg], p_ch [Pa], v_pst [m/s], x_pst [m]).
+        """
+        zeros = jnp.zeros_like(x_v)
+        y = jnp.concatenate([jnp.stack([zeros, zeros, x_v], axis=-1).reshape(-1), yc])
+        a = self._algebraic(y, zeros)  # the valve currents and velocities do not enter these rows
+        return self._chamber_rates(a), a["sigma"]
 
     def piston_forces(self, a):
         """(applied force without friction [N], friction level F_c [N]) from `_algebraic`'s dict."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import equinox as eqx
 import gymnasium
 import numpy as np
 import pytest
@@ -25,6 +26,12 @@ def test_check_env_m0_and_one_step_of_physics():
     obs, r, te, tr, info = env.step(3)  # combination 3 of Fig. 5.8: both load valves open for 5 ms
     assert not info["failure"]
     assert info["actuations"] == 2 and info["air_kg"] > 0
+    assert np.all(np.isfinite(obs)) and np.isfinite(r)
+    assert env.core.integrator_kind == "split"  # the M0 default (epcjax.split)
+    # a plant the split scheme cannot integrate: truncated with info["failure"], finite numbers
+    env._state = eqx.tree_at(lambda s: s.plant.chamber.V_d, env.state, np.nan)
+    obs, r, te, tr, info = env.step(3)
+    assert tr and not te and info["failure"]
     assert np.all(np.isfinite(obs)) and np.isfinite(r)
 
 

@@ -13,12 +13,17 @@ from envs.core import ClutchCore, make_core
 def test_integrator_defaults_and_validation():
     assert make_core("epcjax/ClutchM2-v0").integrator_kind == "rk4"
     assert ClutchCore(model="m1").integrator_kind == "adaptive"
-    assert ClutchCore(model="m0").integrator_kind == "adaptive"
+    assert ClutchCore(model="m0").integrator_kind == "split"
+    assert ClutchCore(model="m0", integrator="adaptive").integrator_kind == "adaptive"
     assert make_core("m2", integrator="adaptive").integrator_kind == "adaptive"
     with pytest.raises(ValueError, match="multiple of n_sub"):
         make_core("m2", n_sub=3)
     with pytest.raises(ValueError, match="non-stiff M2 only"):
         ClutchCore(model="m1", integrator="rk4")
+    with pytest.raises(ValueError, match="for M0 only"):
+        ClutchCore(model="m1", integrator="split")
+    with pytest.raises(ValueError, match="'auto', 'adaptive', 'rk4' or 'split'"):
+        ClutchCore(model="m0", integrator="euler")
 
 
 def test_rk4_matches_the_adaptive_solve_on_random_actions():

@@ -1,0 +1,205 @@
+"""A split scheme for one PWM interval of M0: the valve blocks apart from the chamber/piston block.
+
+    y1, fine = split_interval(model, on, t_off, y0, Ts, config=SolverConfig(rtol=1e-4, atol=1e-4))
+
+Why: over a 5 ms control interval of random PWM the monolithic solve of M0 (16 states, or 20
+with the env's valve-mass meters) takes ~76 Rodas5P steps, nearly all of them to resolve the
+valve transients (current rise, armature flight, contact impacts at the stroke stop and the
+seat); every one of those steps evaluates and factorises the whole 16-20-state system, and
+under vmap every lane waits for the one with the most switches (bench/m0_env_bound.py). But M0
+is four 3-state valve blocks coupled to the 4-state chamber/piston block only weakly: through
+the chamber pressure p_ch in a closed valve's pressure force (2.39) one way, and through the
+strokes x_j in the flow areas (Table 2.4) the other. This module integrates the interval by
+block Jacobi waveform relaxation:
+
+1. the four valve blocks (i, v, x), vmapped, each with its own adaptive Rosenbrock steps, its
+   PWM switch-off as a jump time (steps land on it) and p_ch(t) from the previous sweep (the
+   first sweep holds p_ch at its start value); states saved on a uniform grid of ``grid`` + 1
+   points;
+2. the chamber/piston block (m_ch, p_ch, v_pst, x_pst, plus the four meters when asked for)
+   with the flow areas A_j(x_j(t)) from the C1 cubic Hermite interpolant of the saved strokes
+   (values x_j, slopes v_j = dx_j/dt, both states of the valve block);
+3. ``sweeps`` > 1 repeats 1-2 with p_ch(t) from the previous chamber solve.
+
+Measured against a monolithic solve at 1e-9 on the env's random duties (bench/split_scheme.py,
+docs/performance.md "The split scheme in the env"): over env rollouts at the env's 1e-4 one sweep
+is ~10x more accurate in x_pst than the monolithic solve at the same tolerance (the block error
+norms do not dilute the valve and chamber errors), and the M0 env runs 3.4x faster at batch 1024;
+a second sweep buys nothing measurable at the env level and halves the speed. Its own error (p_ch
+held in the valve blocks, the stroke grid) is ~1 um / 20 Pa over 40-step rollouts.
+
+Why hand-written: the waveform relaxation over blocks with their own step sizes is not in
+diffrax (its multi-term solvers share one step sequence); the blocks' steps are
+`epcjax._rosenbrock.integrate`, the package's Rosenbrock loop.
+
+Differentiable like `epcjax.solve`: ``config.adjoint="forward"`` runs the blocks' loops for
+forward-mode AD, the default ``"recursive"`` the checkpointed loops for reverse mode (the step
+sizes are not differentiated).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from . import _hotpath, _rosenbrock
+from .models.m0 import M0
+from .solve import ROSENBROCK, SolverConfig
+
+GRID = 64  # default grid intervals per interval for the valve strokes (docs/performance.md)
+
+
+def _chamber_sparsity(n_meters: int) -> _rosenbrock.Sparsity:
+    # no rate depends on a meter: the meter columns are zero and share colour 0 with m_ch
+    n = 4 + n_meters
+    pattern = np.zeros((n, n), dtype=bool)
+    pattern[:, :4] = True
+    return _rosenbrock.Sparsity(pattern, np.concatenate([np.arange(4), np.zeros(n_meters, int)]))
+
+
+def grid_intervals(n_sub: int, grid: int = GRID) -> int:
+    """The number of grid intervals: the smallest multiple of ``n_sub`` that is >= ``grid`` (so
+    that the fine samples t0 + i Ts / n_sub are grid points)."""
+    return n_sub * -(-grid // n_sub)
+
+
+def hermite(t, tg, X, V):
+    """C1 cubic Hermite interpolant at ``t`` of values X (G+1, ...) with slopes V on the uniform
+    grid ``tg`` (G+1,)."""
+    h = tg[1] - tg[0]
+    k = jnp.clip(jnp.floor((t - tg[0]) / h).astype(jnp.int32), 0, tg.shape[0] - 2)
+    s = (t - tg[k]) / h
+    h00, h10 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s
+    h01, h11 = -2 * s**3 + 3 * s**2, s**3 - s**2
+    return h00 * X[k] + h10 * h * V[k] + h01 * X[k + 1] + h11 * h * V[k + 1]
+
+
+def split_interval(
+    model: M0,
+    on: Float[Array, "4"],
+    t_off: Float[Array, "4"],
+    y0: Float[Array, " n"],
+    Ts,
+    *,
+    config: SolverConfig,
+    n_sub: int = 1,
+    meters: bool = False,
+    grid: int = GRID,
+    sweeps: int = 1,
+) -> tuple[Float[Array, " n"], dict]:
+    """Integrate M0 over one PWM interval [0, Ts] by the split scheme (module docstring).
+
+    Args:
+        model: an `M0` (its params and smoothing).
+        on: (4,) 1 for the valves [sl, bl, se, be] switched on at the interval start, else 0.
+        t_off: (4,) their switch-off instants after the interval start [s]; >= Ts keeps a valve
+            on to the end (as `epcjax.control.loop.ValveCommand`).
+        y0: M0's 16 states (2.46), followed by the four valve-mass meters [kg] if ``meters``.
+        Ts: the interval length [s].
+        config: a Rosenbrock `SolverConfig` (``solver`` "rodas5p", "rodas4" or "ros34pw2");
+            rtol, atol (scaled by M0's state scale), dt0 and max_steps apply to every block.
+        n_sub: also return the states at i Ts / n_sub, i = 0..n_sub-1 (static).
+        meters: y0 carries the meters (the mass through each valve since they were zeroed),
+            integrated in the chamber block (static).
+        grid: at least this many grid intervals for the strokes (static; `grid_intervals`).
+        sweeps: waveform-relaxation sweeps (static, >= 1).
+
+    Returns:
+        ``(y1, fine)``: the state at Ts and dict(y (n_sub, n), result_code (0 = success, else
+        the first block failure's diffrax code), num_steps (the chamber block's steps plus the
+        most any valve block took in the last sweep), valve_steps (4,), chamber_steps).
+    """
+    if not isinstance(model, M0):
+        raise TypeError(f"split_interval splits M0's valve blocks off; got a {type(model).__name__}")
+    if config.solver not in ROSENBROCK:
+        raise ValueError(f"split_interval needs a Rosenbrock solver {sorted(ROSENBROCK)}, got {config.solver!r}")
+    if config.fixed_steps:
+        raise ValueError(f"split_interval is adaptive; got SolverConfig.fixed_steps={config.fixed_steps}")
+    if sweeps < 1:
+        raise ValueError(f"sweeps must be >= 1, got {sweeps}")
+    if n_sub < 1:
+        raise ValueError(f"n_sub must be >= 1, got {n_sub}")
+    model = _hotpath.prepare_model(model)
+    n_m = 4 if meters else 0
+    y0 = jnp.asarray(y0, float)
+    if y0.shape != (16 + n_m,):
+        raise ValueError(f"y0 must have shape ({16 + n_m},) (M0{' + 4 meters' if meters else ''}), got {y0.shape}")
+    scale = np.asarray(M0.state_scale, dtype=float)
+    vscale = jnp.asarray(scale[:12].reshape(4, 3))
+    cscale = jnp.asarray(np.concatenate([scale[12:], np.full(n_m, 1e-4)]))  # meters as `Metered`
+    G = grid_intervals(n_sub, grid)
+    Ts = jnp.asarray(Ts, float)
+    tg = Ts * jnp.arange(G + 1) / G
+    tab = ROSENBROCK[config.solver]
+    kind = "lax" if config.adjoint == "forward" else "checkpointed"
+    opts = dict(rtol=config.rtol, atol=config.atol, dt0=config.dt0, pcoeff=config.pcoeff, icoeff=config.icoeff,
+                max_steps=config.max_steps, kind=kind, tableau=tab, checkpoints=config.checkpoints)  # fmt: skip
+    on = jnp.asarray(on, float) > 0.5
+    t_off = jnp.asarray(t_off, float)
+    switches = on & (t_off < Ts)
+
+    def valve_block(k, z0, vs, p_ch, held: bool):
+        return _valve_solve(model, k, z0, vs, on[k], t_off[k], switches[k], p_ch, held, tg, opts)
+
+    def chamber_block(zc0, X, V):
+        return _chamber_solve(model, zc0, cscale, X, V, tg, meters, opts)
+
+    yv0 = y0[:12].reshape(4, 3)
+    p_ch = jnp.full((G + 1,), y0[13])
+    codes = []
+    for sweep in range(sweeps):
+        ys_v, zv, nv, cv = jax.vmap(valve_block, in_axes=(0, 0, 0, None, None))(
+            jnp.arange(4), yv0, vscale, p_ch, sweep == 0
+        )
+        ys_c, zc, nc, cc = chamber_block(y0[12:], ys_v[:, :, 2].T, ys_v[:, :, 1].T)
+        p_ch = ys_c[:, 1]
+        codes += [cv, cc[None]]
+    code = jnp.concatenate(codes)
+    first_bad = jnp.argmax(code != _rosenbrock.SUCCESS)
+    result = jnp.where(jnp.any(code != _rosenbrock.SUCCESS), code[first_bad], _rosenbrock.SUCCESS)
+    y1 = jnp.concatenate([zv.reshape(-1), zc])
+    every = G // n_sub
+    fine = jnp.concatenate([ys_v[:, ::every][:, :n_sub].transpose(1, 0, 2).reshape(n_sub, 12),
+                            ys_c[::every][:n_sub]], axis=1)  # fmt: skip
+    return y1, dict(y=fine, result_code=result.astype(jnp.int32), num_steps=nc + jnp.max(nv),
+                    valve_steps=nv, chamber_steps=nc)  # fmt: skip
+
+
+def _valve_solve(model: M0, k, z0, vs, on_k, t_off_k, switches_k, p_ch, held: bool, tg, opts: dict):
+    """Valve ``k``'s block over [0, tg[-1]] (step 1 of the module docstring): states on ``tg``,
+    final state, steps, result code. ``p_ch`` (G+1,) [Pa] on ``tg``; ``held``: use p_ch[0]."""
+
+    def step_rhs(t_start, t_stop):
+        md = jnp.where(on_k & (t_start < t_off_k), 1.0, 0.0)  # the duty on this step (steps land on t_off)
+
+        def f(t, z):
+            pc = p_ch[0] if held else jnp.interp(t, tg, p_ch)
+            return model.valve_block_rates(k, z * vs, md, pc) / vs
+
+        return f
+
+    # a valve that does not switch off inside the interval: a jump time beyond its end (finite: an
+    # inf here turns the reverse pass's 0 * inf into NaN)
+    jumps = jnp.where(switches_k, t_off_k, 2.0 * tg[-1] + 1.0)[None]
+    res = _rosenbrock.integrate(step_rhs, z0 / vs, tg[0], tg[-1], tg, jumps, autonomous=held, **opts)
+    return res.ys * vs, res.z_final * vs, res.num_steps, res.result
+
+
+def _chamber_solve(model: M0, zc0, cscale, X, V, tg, meters: bool, opts: dict):
+    """The chamber/piston block (and the meters) over [0, tg[-1]] (step 2 of the module
+    docstring), the strokes from `hermite` of X, V (G+1, 4) [m, m/s] on ``tg``."""
+
+    def step_rhs(t_start, t_stop):
+        def f(t, z):
+            yc = z * cscale
+            rates, sigma = model.chamber_block_rates(hermite(t, tg, X, V), yc[:4])
+            return (jnp.concatenate([rates, sigma]) if meters else rates) / cscale
+
+        return f
+
+    sparsity = _chamber_sparsity(zc0.shape[0] - 4)
+    res = _rosenbrock.integrate(step_rhs, zc0 / cscale, tg[0], tg[-1], tg, (2.0 * tg[-1] + 1.0)[None], autonomous=False,
+                                sparsity=sparsity, **opts)  # fmt: skip
+    return res.ys * cscale, res.z_final * cscale, res.num_steps, res.result
