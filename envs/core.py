@@ -295,10 +295,10 @@ class ClutchCore(eqx.Module):
             on M1), ``"adaptive"`` (`plant_step`: Tsit5 at 1e-8 on M2, Rodas5P on M1/M0),
             ``"split"`` (M0 only: `epcjax.split.split_interval`, the valve blocks integrated
             apart from the chamber/piston block with ``params.config``'s solver and tolerances;
-            over 40-step rollouts ~10x more accurate in x_pst than the monolithic solve at the
-            same 1e-4 and 3.4x faster at batch 1024; ``info["solver_steps"]`` is then the
-            chamber block's steps plus the most any valve block took; docs/performance.md "The
-            split scheme in the env") or ``"rk4"`` (M2
+            over 40-step rollouts more accurate in x_pst (12x max, 7x RMS error) than the
+            monolithic solve at the same 1e-4, and 3.4x faster at batch 1024;
+            ``info["solver_steps"]`` is then the chamber block's steps plus the most any valve
+            block took; docs/performance.md "The split scheme in the env") or ``"rk4"`` (M2
             only: fixed-step classical RK4 with ``rk4_substeps`` per interval and the input held
             at its value at the interval's start; against the adaptive solve on 64 x 300 random
             actions: max |x_pst error| 7e-8 m (6.9e-6 of X100 = 10 mm), |p_ch error| 0.9 Pa, return

@@ -344,14 +344,16 @@ def integrate(
             capped = (t_new > cap) & ~(lands & (nxt <= t1) & (t_end <= cap))
             t_new = jnp.where(capped, cap, t_new)
             lands = lands & ~capped
-            # A lane that has reached t1 still runs the body under vmap (its result is discarded
-            # by the batched while loop's select), with t_new = t: h = 0 would make W, the stage
-            # couplings C/h and the dense output infinite, and in reverse mode the select's zero
-            # cotangent times those infinities is NaN, poisoning the gradient of every lane that
-            # shares a parameter (found 2026-12-18: a vmapped jax.grad of two M0 solves whose
-            # lanes finished at different iterations was NaN). Such a lane takes a trial step of
-            # its last proposed size instead: finite, and discarded like before.
-            h = jnp.where(t_new > t, t_new - t, st.h)
+            # A lane that is done (t1 reached, failed or out of steps) still runs the body under
+            # vmap (its result is discarded by the batched while loop's select), with t_new = t:
+            # h = 0 would make W, the stage couplings C/h and the dense output infinite, and in
+            # reverse mode the select's zero cotangent times those infinities is NaN, poisoning
+            # the gradient of every lane that shares a parameter (found 2026-12-18: a vmapped
+            # jax.grad of two M0 solves whose lanes finished at different iterations was NaN).
+            # A done lane takes a small trial step instead (at most dt0: its stages stay near z),
+            # discarded like before; a live lane's step is unchanged.
+            live = (t < t1) & (st.result == SUCCESS) & (st.num_steps < max_steps)
+            h = jnp.where(live, t_new - t, jnp.minimum(st.h, dt0))
             t_stop = jnp.where(lands & (nxt <= t1), jnp.nextafter(t_end, -jnp.inf), t_new)
             t_stop = jnp.maximum(t_stop, t)
         f = step_rhs(t, t_stop)

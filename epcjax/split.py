@@ -14,19 +14,20 @@ block Jacobi waveform relaxation:
 
 1. the four valve blocks (i, v, x), vmapped, each with its own adaptive Rosenbrock steps, its
    PWM switch-off as a jump time (steps land on it) and p_ch(t) from the previous sweep (the
-   first sweep holds p_ch at its start value); states saved on a uniform grid of ``grid`` + 1
-   points;
+   first sweep holds p_ch at its start value); states saved on a uniform grid of
+   `grid_intervals` (n_sub, grid) + 1 points (65 for the env's n_sub = 1, 66 for n_sub = 5);
 2. the chamber/piston block (m_ch, p_ch, v_pst, x_pst, plus the four meters when asked for)
    with the flow areas A_j(x_j(t)) from the C1 cubic Hermite interpolant of the saved strokes
    (values x_j, slopes v_j = dx_j/dt, both states of the valve block);
 3. ``sweeps`` > 1 repeats 1-2 with p_ch(t) from the previous chamber solve.
 
 Measured against a monolithic solve at 1e-9 on the env's random duties (bench/split_scheme.py,
-docs/performance.md "The split scheme in the env"): over env rollouts at the env's 1e-4 one sweep
-is ~10x more accurate in x_pst than the monolithic solve at the same tolerance (the block error
-norms do not dilute the valve and chamber errors), and the M0 env runs 3.4x faster at batch 1024;
-a second sweep buys nothing measurable at the env level and halves the speed. Its own error (p_ch
-held in the valve blocks, the stroke grid) is ~1 um / 20 Pa over 40-step rollouts.
+docs/performance.md "The split scheme in the env"): over env rollouts at the env's 1e-4 one
+sweep is more accurate in x_pst than the monolithic solve at the same tolerance (12x in the
+max, 7x in the RMS error; the block error norms do not dilute the valve and chamber errors),
+and the M0 env runs 3.4x faster at batch 1024; a second sweep buys nothing measurable at the
+env level and halves the speed. Its own error (p_ch held in the valve blocks, the stroke grid)
+is ~1 um / 20 Pa over 40-step rollouts.
 
 Why hand-written: the waveform relaxation over blocks with their own step sizes is not in
 diffrax (its multi-term solvers share one step sequence); the blocks' steps are
@@ -117,6 +118,11 @@ def split_interval(
         raise ValueError(f"split_interval needs a Rosenbrock solver {sorted(ROSENBROCK)}, got {config.solver!r}")
     if config.fixed_steps:
         raise ValueError(f"split_interval is adaptive; got SolverConfig.fixed_steps={config.fixed_steps}")
+    if config.adjoint == "direct":
+        raise ValueError("split_interval runs the Rosenbrock loops: SolverConfig.adjoint must be 'recursive' (reverse "
+                         "mode, the default) or 'forward', got 'direct'")
+    if grid < 1:
+        raise ValueError(f"grid must be >= 1 grid interval, got {grid}")
     if sweeps < 1:
         raise ValueError(f"sweeps must be >= 1, got {sweeps}")
     if n_sub < 1:

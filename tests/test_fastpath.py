@@ -253,12 +253,13 @@ def test_vmapped_reverse_mode_with_lanes_finishing_apart():
         return jnp.sum(r.ys[:, 0]), r.num_steps
 
     amps = jnp.asarray([0.0, 3.0])
-    g_one = _jit(jax.vmap(jax.grad(lambda m, a: loss(m, a)[0]), in_axes=(None, 0)))(5.0, amps)
+    grad_one = _jit(jax.grad(lambda m, a: loss(m, a)[0]))  # unbatched: one lane per call
+    g_one = np.asarray([float(grad_one(5.0, a)) for a in amps])
     g_all = _jit(jax.grad(lambda m: jnp.sum(jax.vmap(lambda a: loss(m, a)[0])(amps))))(5.0)
     steps = _jit(jax.vmap(lambda a: loss(5.0, a)[1]))(amps)
     assert int(steps[0]) != int(steps[1])  # the lanes finish at different iterations
-    assert np.all(np.isfinite(np.asarray(g_one))) and np.isfinite(float(g_all))
-    assert abs(float(g_all) / float(jnp.sum(g_one)) - 1.0) < 1e-10
+    assert np.all(np.isfinite(g_one)) and np.isfinite(float(g_all))
+    assert abs(float(g_all) / float(np.sum(g_one)) - 1.0) < 1e-10
 
 
 def test_quantised_step_sizes():

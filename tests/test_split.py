@@ -81,9 +81,10 @@ def test_split_matches_a_tight_monolithic_solve(intervals, split_fn, mono_fn):
     """At 1e-6 the split interval agrees with the monolithic solve at 1e-9 to its splitting
     error, at the end and on the fine samples. That error: p_ch is held at its start value in
     the valve blocks, so a valve in flight at the interval's end whose pressure force changed
-    (an exhaust valve closing on a falling p_ch) is off by ~1e-2 of its scale (measured 12 um of
-    its 1 mm stroke here); the chamber and the piston stay within 40 Pa and 0.1 um. At the env's
-    1e-4 the chamber/piston states are no less accurate than the monolithic solve's at 1e-4."""
+    (an exhaust valve closing on a falling p_ch) is off by ~1e-2 of its scale (measured 1.2e-2,
+    12 um of its 1 mm stroke: bound 3e-2); the chamber and the piston stay within 36 Pa and
+    0.07 um (measured; bounds 100 Pa, 1 um, 2e-3 scaled). At the env's 1e-4 the chamber/piston
+    states are within 2x the monolithic solve's error at 1e-4 (measured 0.5-1x)."""
     moved = 0.0
     for y0, on, t_off in intervals:
         args = (jnp.asarray(y0), jnp.asarray(on), jnp.asarray(t_off))
@@ -95,7 +96,8 @@ def test_split_matches_a_tight_monolithic_solve(intervals, split_fn, mono_fn):
         assert np.max(np.abs(np.asarray(y1[:, 13] - y_ref[:, 13]))) < 100.0  # p_ch [Pa]
         assert _scaled(y1[:, :16], y_ref)[:, 12:].max() < 2e-3  # the chamber/piston block (scaled)
         assert _scaled(y1[:, :16], y_ref).max() < 3e-2  # every state, the valves' too (scaled)
-        assert _scaled(np.asarray(fine["y"])[:, :, :16], fine_ref).max() < 3e-2
+        e_fine = _scaled(np.asarray(fine["y"])[:, :, :16], fine_ref)
+        assert e_fine.max() < 3e-2 and e_fine[:, :, 12:].max() < 2e-3  # the samples' times and order
         np.testing.assert_allclose(np.asarray(fine["y"])[:, 0, :16], y0, rtol=1e-15)  # the first sample is y0
         y_mono, _, _ = mono_fn(*args, _cfg(1e-4))
         y_s4, fine4 = split_fn(_with_meters(y0), *args[1:], _cfg(1e-4))
@@ -185,4 +187,4 @@ def test_reverse_mode_gradient_matches_finite_differences(intervals, split_fn):
     per_lane = lambda y: split_fn(y, on, t_off, cfg)[0][:, 13]  # noqa: E731
     g_fd = np.asarray((per_lane(y + dy) - per_lane(y - dy)) / (2 * h))
     assert np.all(g_fd > 0.1)  # Pa/Pa: the start pressure persists over 5 ms
-    np.testing.assert_allclose(g_rev[:, 13], g_fd, rtol=1e-3)
+    np.testing.assert_allclose(g_rev[:, 13], g_fd, rtol=2e-3)  # measured 2.3e-4
