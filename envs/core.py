@@ -81,7 +81,6 @@ from jaxtyping import Array, Float, Int, PRNGKeyArray
 import epcjax  # noqa: F401  (float64)
 from epcjax.control.base import X100, flow_limits
 from epcjax.control.loop import Metered, ValveCommand, plant_step, rest_state
-from epcjax.split import split_interval
 from epcjax.control.massflow import COMBINATIONS
 from epcjax.control.sequences import N_SEGMENTS, Reference, engagement_test, step_test
 from epcjax.inputs import DutySchedule, MassFlowSchedule
@@ -89,6 +88,7 @@ from epcjax.models import make_model
 from epcjax.params import IC2_BOX, Params, default_params, replace
 from epcjax.smoothing import DEFAULT, Smoothing
 from epcjax.solve import SOLVERS, SolverConfig
+from epcjax.split import split_interval
 
 from . import references as refs
 

@@ -186,9 +186,7 @@ def _valve_solve(model: M0, k, z0, vs, on_k, t_off_k, switches_k, p_ch, held: bo
 
         return f
 
-    # a valve that does not switch off inside the interval: a jump time beyond its end (finite: an
-    # inf here turns the reverse pass's 0 * inf into NaN)
-    jumps = jnp.where(switches_k, t_off_k, 2.0 * tg[-1] + 1.0)[None]
+    jumps = jnp.where(switches_k, t_off_k, jnp.inf)[None]  # inf: no switch-off inside the interval
     res = _rosenbrock.integrate(step_rhs, z0 / vs, tg[0], tg[-1], tg, jumps, autonomous=held, **opts)
     return res.ys * vs, res.z_final * vs, res.num_steps, res.result
 
@@ -206,6 +204,6 @@ def _chamber_solve(model: M0, zc0, cscale, X, V, tg, meters: bool, opts: dict):
         return f
 
     sparsity = _chamber_sparsity(zc0.shape[0] - 4)
-    res = _rosenbrock.integrate(step_rhs, zc0 / cscale, tg[0], tg[-1], tg, (2.0 * tg[-1] + 1.0)[None], autonomous=False,
-                                sparsity=sparsity, **opts)  # fmt: skip
+    res = _rosenbrock.integrate(step_rhs, zc0 / cscale, tg[0], tg[-1], tg, None, autonomous=False, sparsity=sparsity,
+                                **opts)  # fmt: skip
     return res.ys * cscale, res.z_final * cscale, res.num_steps, res.result

@@ -34,7 +34,7 @@ def m0_env(n_sub: int = 5):
 
     # the monolithic adaptive solve, on which bench/results/rl's policy benchmark was recorded (the
     # registered M0 default is the split scheme since 2026-12-18: the same physics within the
-    # solver tolerance, docs/performance.md "The split scheme"); pinned so those numbers reproduce
+    # solver tolerance, docs/performance.md "The split scheme in the env"); pinned so those numbers reproduce
     return build("m0", action="flow", n_sub=n_sub, integrator="adaptive")
 
 
