@@ -26,7 +26,7 @@ import json, time, sys
 t_import = time.perf_counter()
 import jax, jax.numpy as jnp, equinox as eqx, numpy as np
 import epcjax
-from epcjax.solve import evaluate_outputs
+from epcjax.solvers import evaluate_outputs
 name, what = sys.argv[1], sys.argv[2]
 model = epcjax.make_model(name)
 setup = epcjax.get_scenario("clutching").setup(name)

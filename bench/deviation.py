@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import epcjax
 from epcjax.characteristic import PchipTable
-from epcjax.indices import l2_deviation
+from epcjax.analysis.deviation import l2_deviation
 from _common import machine, write
 
 N_SAVE = 1401

@@ -8,7 +8,7 @@ output points. Two epcjax solvers, each at the tolerance matched to CVODES' stat
 rtol 1e-6 (`_wp.matched_tolerance`):
 
 * ``rodas5p`` (the default solver; its derivatives contain the derivative of its Jacobian);
-* ``ros34pw2``, the W-method, whose Jacobian is held constant for AD (`epcjax._rosenbrock`):
+* ``ros34pw2``, the W-method, whose Jacobian is held constant for AD (`epcjax.solvers._rosenbrock`):
   cheaper derivatives of the same accuracy, a slower plain solve (order 3).
 
 For each: the plain solve (default adjoint); S(t) = d y(t) / d lambda on the whole grid by
@@ -187,7 +187,7 @@ def main(argv=None) -> dict:
     g_err = {s: float(np.max(np.abs((grads[s] - g_fd) * lam_np)) / np.max(np.abs(g_fd * lam_np)))
              if np.all(np.isfinite(grads[s])) else float("nan") for s in SOLVERS}  # fmt: skip
     # reverse against forward mode through the same discretisation: equal to rounding when the
-    # backward pass replays the forward steps (epcjax._rosenbrock._quantise)
+    # backward pass replays the forward steps (epcjax.solvers._rosenbrock._quantise)
     def rel_g(a, b):
         return float(np.max(np.abs((a - b) * lam_np)) / np.max(np.abs(b * lam_np)))
 

@@ -47,11 +47,11 @@ from _common import machine, write
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from envs.core import TS, ClutchCore  # noqa: E402
 
-from epcjax import _hotpath, _rosenbrock  # noqa: E402
+from epcjax.solvers import _prepare as _hotpath, _rosenbrock  # noqa: E402
 from epcjax.control.loop import Metered  # noqa: E402
 from epcjax.inputs import DutySchedule  # noqa: E402
 from epcjax.models.m0 import M0  # noqa: E402
-from epcjax.solve import ROSENBROCK  # noqa: E402
+from epcjax.solvers import ROSENBROCK  # noqa: E402
 
 TARGET = 1e4  # env steps/s at batch 1024 (issue 6)
 

@@ -214,7 +214,7 @@ def summary(runs: list[dict]) -> str:
                  if "valve_blocks" in eb else ""), ""]  # fmt: skip
     if ss and ss.get("rows"):
         base = ss["rows"][0]
-        L += ["## The split scheme (`split_scheme.json`, `epcjax.split`, the M0 env's default)", "",
+        L += ["## The split scheme (`split_scheme.json`, `epcjax.solvers._waveform`, the M0 env's default)", "",
               f"One 5 ms interval of random duties, batch {ss['batch']}, bare plant, errors against the monolithic "
               "solve at 1e-9:", ""]  # fmt: skip
         for r in ss["rows"]:

@@ -10,7 +10,7 @@ shared; the load average is recorded).
    parameters of Fig. 4.2: plain solve, forward S, reverse S (jacrev), reverse gradient of a
    scalar loss, the sensitivity equation; the median of repeated calls after a warm-up, and the
    compilation time (first call minus median). Optionally the same for M0 (2 parameters).
-2. Sweep throughput: trajectories per second of `epcjax.sweep` (vmap over the parameter vector,
+2. Sweep throughput: trajectories per second of `epcjax.analysis.sweep` (vmap over the parameter vector,
    one chunk of the batch size) for batch sizes 1..4096 of randomly perturbed (A_pst, V_d, k_pst,
    p_amb), against a Python loop over scipy ``solve_ivp`` (Radau and LSODA) on the same M2
    (a NumPy port of the same equations, checked against the JAX vector field), at matched
@@ -39,8 +39,8 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 import epcjax  # noqa: E402
-from epcjax import sensitivity as sens  # noqa: E402
-from epcjax.sweep import sweep  # noqa: E402
+from epcjax.analysis import sensitivity as sens  # noqa: E402
+from epcjax.analysis.sweep import sweep  # noqa: E402
 
 RESULTS = ROOT / "bench" / "results"
 
@@ -62,7 +62,7 @@ def bench_sensitivity(model_name: str, scenario: str, names, repeat: int, t0=Non
     model = epcjax.make_model(model_name)
     pr = sens.make_problem(model, scenario, names, t0=t0, t1=t1, n_save=201)
     cfg = epcjax.SolverConfig()
-    fwd = sens._with_adjoint(cfg, "forward")
+    fwd = sens.with_adjoint(cfg, "forward")
     lam = pr.nominal
     scale = jnp.asarray(model.state_scale)
     plain = eqx.filter_jit(sens.trajectory)
@@ -72,8 +72,8 @@ def bench_sensitivity(model_name: str, scenario: str, names, repeat: int, t0=Non
 
     rows = {}
     traj, rows["plain solve"] = _timed(lambda: plain(pr, lam, cfg).y, repeat)
-    _, rows["forward S (jacfwd)"] = _timed(lambda: sens._forward(pr, lam, fwd)[0], repeat)
-    _, rows["reverse S (jacrev)"] = _timed(lambda: sens._reverse(pr, lam, cfg)[0], max(1, repeat // 2))
+    _, rows["forward S (jacfwd)"] = _timed(lambda: sens.forward_jacobian(pr, lam, fwd)[0], repeat)
+    _, rows["reverse S (jacrev)"] = _timed(lambda: sens.reverse_jacobian(pr, lam, cfg)[0], max(1, repeat // 2))
     _, rows["reverse gradient (grad of a scalar)"] = _timed(lambda: sens._value_and_grad(pr, objective, lam, cfg)[1], repeat)
     _, rows["sensitivity equation (4.38)"] = _timed(lambda: sens._equation(pr, lam, cfg).y, repeat)
     base = rows["plain solve"]["median_s"]

@@ -4,7 +4,7 @@
 
 For every scenario of MODEL.md and every model that runs it, the L2 deviation (3.3) of p_ch and
 x_pst between the default smooth solution and the exact hard-mode solution (M0: the event solver
-of epcjax.hybrid), with step counts and wall times; then the x_pst deviation on
+of epcjax.solvers._hybrid), with step counts and wall times; then the x_pst deviation on
 `disengage-small` for width scales 8, 4, 2, 1, 0.5, 0.25. Writes bench/results/smoothing.json/.md.
 """
 
@@ -13,7 +13,7 @@ from __future__ import annotations
 import time
 
 import epcjax
-from epcjax.indices import l2_deviation
+from epcjax.analysis.deviation import l2_deviation
 from epcjax.scenarios import NAMES, get_scenario
 from _common import machine, write
 

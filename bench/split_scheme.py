@@ -1,11 +1,11 @@
-"""The split scheme for M0's 5 ms control steps (`epcjax.split`, the M0 env's default) against the
+"""The split scheme for M0's 5 ms control steps (`epcjax.solvers._waveform`, the M0 env's default) against the
 monolithic solve: speed and accuracy per interval, and accuracy over env rollouts.
 
     python bench/split_scheme.py [--batch 1024] [--rollout-batch 32] [--rollout-steps 40]
 
 Why: `m0_env_bound.py` shows that the valve transients set M0's step count and that with 16
 evaluations of the 20-state right-hand side per Rodas5P step the monolithic solve cannot go
-much beyond ~1,100 env steps/s on this CPU. `epcjax.split.split_interval` integrates the four
+much beyond ~1,100 env steps/s on this CPU. `epcjax.solvers._waveform.split_interval` integrates the four
 valve blocks apart from the chamber/piston block (block Jacobi waveform relaxation; its
 docstring). Measured here, side by side in one process:
 
@@ -41,7 +41,7 @@ from envs.core import TS, ClutchCore  # noqa: E402
 
 import epcjax  # noqa: E402
 from epcjax.control.loop import ValveCommand  # noqa: E402
-from epcjax.split import split_interval  # noqa: E402
+from epcjax.solvers._waveform import split_interval  # noqa: E402
 
 TOL = 1e-4  # the env's M0 tolerance (envs.core.fast_config)
 
@@ -174,7 +174,7 @@ def main(argv=None) -> dict:
     base = rows[0]["plant_steps_per_s"]
     mach = machine()
     lines = [
-        "# The split scheme for M0's 5 ms steps (bench/split_scheme.py, `epcjax.split`)", "",
+        "# The split scheme for M0's 5 ms steps (bench/split_scheme.py, `epcjax.solvers._waveform`)", "",
         f"Machine: {mach['cpu']}, {mach['cores']} cores, load {mach['load_avg_1min']}, {mach['date']}.", "",
         f"## One interval, batch {args.batch}", "",
         f"One 5 ms interval of random IC1-projected duties from env states; Rodas5P (or ROS34PW2) at rtol = atol = "

@@ -232,9 +232,9 @@ def main(argv=None) -> dict:
         if model not in args.models:
             continue
         if model == "m0":
-            # epcjax refuses fixed steps on M0 (epcjax._hotpath.FIXED_STEP_UNSAFE); lifted here
+            # epcjax refuses fixed steps on M0 (epcjax.solvers._prepare.FIXED_STEP_UNSAFE); lifted here
             # only to measure why: the fixed Rosenbrock steps diverge on its valve contacts
-            from epcjax import _hotpath
+            from epcjax.solvers import _prepare as _hotpath
 
             saved, _hotpath.FIXED_STEP_UNSAFE = _hotpath.FIXED_STEP_UNSAFE, ()
             try:

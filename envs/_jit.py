@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import jax
 
-from epcjax.solve import _CPU_COMPILER_OPTIONS as CPU_OPTIONS  # one table for the package
+from epcjax.solvers import CPU_COMPILER_OPTIONS as CPU_OPTIONS  # one table for the package
 
 
 # XLA's backend (LLVM) optimisation off: a shorter compile at slower steps, for short runs whose

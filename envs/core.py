@@ -87,8 +87,8 @@ from epcjax.inputs import DutySchedule, MassFlowSchedule
 from epcjax.models import make_model
 from epcjax.params import IC2_BOX, Params, default_params, replace
 from epcjax.smoothing import DEFAULT, Smoothing
-from epcjax.solve import SOLVERS, SolverConfig
-from epcjax.split import split_interval
+from epcjax.solvers import SOLVERS, SolverConfig
+from epcjax.solvers._waveform import split_interval
 
 from . import references as refs
 
@@ -181,7 +181,7 @@ class EnvParams(eqx.Module):
 
     def validate(self) -> "EnvParams":
         """Raise ValueError on out-of-range concrete fields (traced ones are skipped); returns self."""
-        from epcjax._validate import is_concrete
+        from epcjax.validation import is_concrete
 
         def concrete(name):
             return is_concrete(getattr(self, name))
@@ -293,7 +293,7 @@ class ClutchCore(eqx.Module):
         currents: append the four valve currents to the observation (M0; zeros otherwise).
         integrator: ``"auto"`` (the default: ``"rk4"`` on M2, ``"split"`` on M0, ``"adaptive"``
             on M1), ``"adaptive"`` (`plant_step`: Tsit5 at 1e-8 on M2, Rodas5P on M1/M0),
-            ``"split"`` (M0 only: `epcjax.split.split_interval`, the valve blocks integrated
+            ``"split"`` (M0 only: `epcjax.solvers._waveform.split_interval`, the valve blocks integrated
             apart from the chamber/piston block with ``params.config``'s solver and tolerances;
             over 40-step rollouts more accurate in x_pst (12x max, 7x RMS error) than the
             monolithic solve at the same 1e-4, and 3.4x faster at batch 1024;

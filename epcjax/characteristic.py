@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from ._validate import check_finite, check_positive, is_concrete
+from .validation import check_finite, check_positive, is_concrete
 
 # MODEL.md 2: the canonical knot table of Fl(x) [x in mm, Fl in N].
 CANONICAL_X_MM = (0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.071, 7.0, 10.0, 11.0, 12.0, 13.5, 15.43, 17.5, 20.0, 22.0)

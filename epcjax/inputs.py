@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._validate import is_concrete
+from .validation import is_concrete
 
 VALVE_INDEX = {"sl": 0, "bl": 1, "se": 2, "be": 3}
 PAD_TIME = 1e9  # padded switching instants lie far beyond any horizon [s]

@@ -25,7 +25,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._validate import check_nonnegative, check_positive, check_range
+from .validation import check_nonnegative, check_positive, check_range
 from .characteristic import CubicFl2, LoadCharacteristic, PchipTable
 
 
@@ -222,7 +222,7 @@ class Disturbances(eqx.Module):
 
     def check_ic2(self, strict: bool = False) -> None:
         """Warn (or with ``strict`` raise ``ValueError``) for entries outside the box IC2."""
-        from ._validate import is_concrete
+        from .validation import is_concrete
 
         import numpy as np
 
@@ -338,7 +338,7 @@ def replace(params: Params, **values) -> Params:
 
 def _validate_concrete(params: Params, values: Mapping[str, Any]) -> None:
     """Re-run the field checks for a `replace` with concrete values (tree_at skips __init__)."""
-    from ._validate import is_concrete
+    from .validation import is_concrete
 
     if not is_concrete(list(values.values())):
         return

@@ -26,7 +26,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax.numpy as jnp
 
-from ._validate import check_positive
+from .validation import check_positive
 
 
 def _w(default: float):

@@ -43,7 +43,7 @@ def run(models):
 def outputs(models, run):
     """``outputs(model_key, scenario)`` -> dict of algebraic outputs along the trajectory."""
     from epcjax.scenarios import get_scenario
-    from epcjax.solve import evaluate_outputs
+    from epcjax.solvers import evaluate_outputs
 
     @functools.cache
     def _outputs(key: str, scenario: str):

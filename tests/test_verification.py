@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import epcjax
-from epcjax.indices import l2_deviation
+from epcjax.analysis.deviation import l2_deviation
 from epcjax.scenarios import VERIFICATION
 
 MODES = ("m0", "m0_hard")

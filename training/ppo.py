@@ -34,7 +34,7 @@ TRAIN_ENV_M1 = dict(action="flow", pwm=False, length_jitter=100, x0_jitter=1e-3)
 
 def train_config(model: str = "m1") -> dict:
     """The env keywords `train_ppo` uses by default for ``model``."""
-    from epcjax.solve import SOLVERS, SolverConfig
+    from epcjax.solvers import SOLVERS, SolverConfig
 
     if model == "m2":
         return dict(action="sigma", integrator="rk4", length_jitter=100, x0_jitter=1e-3)

@@ -113,7 +113,7 @@ def fixed_step_accuracy(n_steps: int = 100, n_envs: int = 4) -> dict:
 
     from envs._jit import jit
     from envs.gym_env import build
-    from epcjax.solve import SolverConfig
+    from epcjax.solvers import SolverConfig
     from training.ppo import train_config
 
     kw = train_config("m1")

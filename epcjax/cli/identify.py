@@ -64,7 +64,7 @@ def _task_m0(args, out: Path) -> list[Path]:
     import jax.numpy as jnp
     import numpy as np
 
-    from .. import identify as idf
+    from ..analysis import identify as idf
     from .. import make_model
     from ..io import write_json
 
@@ -134,10 +134,10 @@ def _task_simplify(args, out: Path) -> list[Path]:
     import jax.numpy as jnp
     import numpy as np
 
-    from .. import identify as idf
+    from ..analysis import identify as idf
     from .. import make_model, simulate
-    from .. import sensitivity as sens
-    from ..indices import l2_deviation, total_deviation
+    from ..analysis import sensitivity as sens
+    from ..analysis.deviation import l2_deviation, total_deviation
     from ..io import write_json
     from ..plots import comparison_figure
 
@@ -156,7 +156,7 @@ def _task_simplify(args, out: Path) -> list[Path]:
         res = idf.fit(problem, residual, config=config, max_iter=args.max_iter, progress=not args.no_progress)
         dev = {}
         for tag, lam in (("before", problem.nominal), ("after", res.lam_fit)):
-            _, traj = sens._forward(problem, jnp.asarray(lam), sens._with_adjoint(config, "forward"))
+            _, traj = sens.forward_jacobian(problem, jnp.asarray(lam), sens.with_adjoint(config, "forward"))
             y = np.asarray(traj.y)
             e_p, e_x = float(l2_deviation(t, y_ref[:, 0], y[:, 0])), float(l2_deviation(t, y_ref[:, 1], y[:, 2]))
             dev[tag] = {"p_ch": e_p, "x_pst": e_x, "total": float(total_deviation(e_p, e_x))}

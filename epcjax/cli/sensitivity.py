@@ -21,13 +21,13 @@ def add_solver_args(p: argparse.ArgumentParser, rtol: float = 1e-6, solver: str 
 
 
 def config_from(args):
-    from ..solve import SolverConfig
+    from ..solvers import SolverConfig
 
     return SolverConfig(solver=args.solver, rtol=args.rtol, atol=args.rtol if args.atol is None else args.atol)
 
 
 def parse_names(text: str | None, default):
-    from ..sensitivity import check_names
+    from ..analysis.sensitivity import check_names
 
     if not text:
         return tuple(default)
@@ -88,7 +88,7 @@ def _s_figure(res, path, title):
 
 def run(args: argparse.Namespace) -> int:
     from .. import make_model
-    from .. import sensitivity as sens
+    from ..analysis import sensitivity as sens
     from ..io import write_json
 
     out = Path(args.out)
@@ -129,7 +129,7 @@ def _fig42(args, out: Path, config) -> int:
     from tqdm.auto import tqdm
 
     from .. import make_model
-    from .. import sensitivity as sens
+    from ..analysis import sensitivity as sens
     from ..io import write_json
 
     names = parse_names(args.params, sens.FIG42_PARAMS)

@@ -34,7 +34,7 @@ def register(sub) -> None:
     p.add_argument("--atol", type=float, default=1e-6,
                    help="absolute tolerance in units of each state's scale (default 1e-6)")  # fmt: skip
     p.add_argument("--solver", default="rodas5p",
-                   help="rodas5p/rodas4 (Rosenbrock, epcjax._rosenbrock), ros34pw2 (W-method, for derivatives), kvaerno3/4/5 (diffrax implicit), "
+                   help="rodas5p/rodas4 (Rosenbrock, epcjax.solvers._rosenbrock), ros34pw2 (W-method, for derivatives), kvaerno3/4/5 (diffrax implicit), "
                         "tsit5/dopri5/dopri8 (explicit, non-stiff M2 only) (default rodas5p)")  # fmt: skip
     p.add_argument("--t1", type=float, default=None, help="end time [s] (default: the scenario's horizon)")
     p.add_argument("--dt-save", type=float, default=1e-4, help="output spacing [s] (default 1e-4)")
@@ -46,14 +46,14 @@ def register(sub) -> None:
 def _run_one(model_name, scenario, args):
     from .. import make_model, simulate
     from ..scenarios import get_scenario
-    from ..solve import SolverConfig, evaluate_outputs
+    from ..solvers import SolverConfig, evaluate_outputs
 
     model = make_model(model_name, smoothing=args.smoothing)
     setup = get_scenario(scenario).setup(model_name)
     t1 = setup.t1 if args.t1 is None else args.t1
     n_save = int(round((t1 - setup.t0) / args.dt_save)) + 1
     config = SolverConfig(solver=args.solver, rtol=args.rtol, atol=args.atol)
-    from ..solve import ROSENBROCK
+    from ..solvers import ROSENBROCK
 
     # a tqdm bar over simulated time where the run takes long (the diffrax solvers and the hybrid
     # hard mode); the Rosenbrock path runs M0 clutching in well under a second after compiling
@@ -79,7 +79,7 @@ def _run_one(model_name, scenario, args):
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..indices import l2_deviation, total_deviation
+    from ..analysis.deviation import l2_deviation, total_deviation
     from ..io import write_columns, write_json
     from ..plots import chamber_figure, comparison_figure, valve_figure
 

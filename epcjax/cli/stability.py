@@ -33,9 +33,9 @@ def _simulate(model, V_d: float, progress: bool) -> list[dict]:
     """Closed valves from p slightly off the unstable middle equilibrium, same gas mass."""
     import numpy as np
 
-    from .. import stability as stab
+    from ..analysis import stability as stab
     from ..inputs import MassFlowSchedule
-    from ..solve import solve
+    from ..solvers import solve
 
     m = stab.with_dead_volume(model, V_d)
     folds = stab.fold_points(m)
@@ -64,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from .. import make_model
-    from .. import stability as stab
+    from ..analysis import stability as stab
     from ..characteristic import PchipTable
     from ..io import write_json
 

@@ -91,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
     import jax
 
     from .. import make_model
-    from ..sweep import grid_from_spec, sweep
+    from ..analysis.sweep import grid_from_spec, sweep
 
     if bool(args.grid) == bool(args.members):
         raise SystemExit("give --grid NAME=SPEC (one or more) or --members FILE.json")

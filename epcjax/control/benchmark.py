@@ -57,7 +57,7 @@ def make_loop(name: str, plant_params=None, smc: dict | None = None, lq_Q=None, 
     plant parameters unless ``plant_params``; the controllers always use the nominal design
     model (the robustness sweep perturbs the plant only)."""
     from .. import make_model
-    from ..solve import SolverConfig
+    from ..solvers import SolverConfig
     from .loop import ClosedLoop, DirectMassFlow, TrueState
     from .massflow import DynamicDecomposition, StaticDecomposition, ideal_lut
     from .observer import HighGainObserver

@@ -43,7 +43,7 @@ from ..inputs import PAD_TIME, DutySchedule, Input, MassFlowSchedule
 from ..models import M0, M1, M2
 from ..models.base import PlantModel
 from ..physics.ideal_valves import xi_exhaust, xi_load
-from ..solve import SolverConfig, solve
+from ..solvers import SolverConfig, solve
 from .base import X100, Command, Estimate, Measurement, RefSample
 from .sequences import Reference
 
@@ -69,7 +69,7 @@ class Metered(eqx.Module):
 
     @property
     def meter_rows_like(self) -> str:
-        """For the solver's hot path (`epcjax._hotpath.jacobian_sparsity`): the inner state whose
+        """For the solver's hot path (`epcjax.solvers._prepare.jacobian_sparsity`): the inner state whose
         row of df/dz contains each meter's row. A meter's rate is a valve flow and depends on the
         plant states as the chamber's mass balance does (M0: d m_ch/dt; M1/M2: d p_ch/dt)."""
         return "m_ch" if "m_ch" in self.inner.state_names else "p_ch"
@@ -275,7 +275,7 @@ class ClosedLoop(eqx.Module):
     config: SolverConfig | None = None
 
     def __check_init__(self):
-        from .._validate import is_concrete
+        from ..validation import is_concrete
 
         if self.plant.smoothing.hard:
             raise ValueError("the closed loop needs a smooth plant (the hard M0 solver is host-side); "

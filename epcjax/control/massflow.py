@@ -275,7 +275,7 @@ def measure_point(duty, dp, U_sup, T: float = 5e-3, n_periods: int = 3, n_skip: 
     """sigma_T/sigma_m of the small (se) and big (be) valve at one (t_s/T, Delta-p, U_sup):
     the mean flow over periods n_skip..n_periods of steady PWM, divided by the fully open flow.
     Pure (vmap it). Returns (ratio (2,), result_code)."""
-    from ..solve import SolverConfig, solve
+    from ..solvers import SolverConfig, solve
     from .loop import Metered
 
     _check_periods(n_periods, n_skip)
@@ -392,7 +392,7 @@ def mean_flow_on_m0(sigma, p_ch, U_sup, lut: ValveLUT | None = None, T: float = 
     constant demand ``sigma`` [kg/s] at chamber pressure ``p_ch`` [Pa] (held by the 1 m^3
     measurement chamber) and supply voltage ``U_sup`` [V]: steady PWM, mean over periods
     n_skip..n_periods (load flow positive, exhaust negative). Pure (vmap it)."""
-    from ..solve import SolverConfig, solve
+    from ..solvers import SolverConfig, solve
     from .base import Measurement
     from .loop import Metered
 

@@ -88,7 +88,7 @@ class Reference(eqx.Module):
 
 
 def _concrete(x) -> bool:
-    from .._validate import is_concrete
+    from ..validation import is_concrete
 
     return is_concrete(x)
 

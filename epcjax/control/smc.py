@@ -76,12 +76,12 @@ class SlidingMode(eqx.Module):
         return cls(w_eq=1.0, **kw)
 
     def __check_init__(self):
-        from .._validate import check_positive
+        from ..validation import check_positive
 
         check_positive("SlidingMode", "lam", self.lam, "1/s")
         check_positive("SlidingMode", "k", self.k, "kg/s")
         check_positive("SlidingMode", "phi", self.phi, "m/s^2")
-        from .._validate import check_nonnegative
+        from ..validation import check_nonnegative
 
         check_nonnegative("SlidingMode", "e_band", self.e_band, "m")
 

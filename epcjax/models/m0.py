@@ -35,7 +35,7 @@ FREE, SLIP, STICK = 0, 1, 2  # friction modes, see `HybridMode`
 class HybridMode(eqx.Module):
     """Discrete state of the hard-mode hybrid automaton (leaves: no recompilation).
 
-    Ordinary solves leave it at its default. The exact hard-mode solver `epcjax.hybrid` sets it
+    Ordinary solves leave it at its default. The exact hard-mode solver `epcjax.solvers._hybrid` sets it
     phase by phase:
 
     * ``friction`` = `FREE` (0): F_fr = F_c sign(v_pst) with the smoothing's width;
@@ -113,7 +113,7 @@ class M0(PlantModel):
         dx_pst = a["v_pst"]  # (2.66)
         return jnp.stack([dm, dp, dv_pst, dx_pst])
 
-    # --- the blocks of the split scheme (`epcjax.split`) ------------------------------------
+    # --- the blocks of the split scheme (`epcjax.solvers._waveform`) ------------------------------------
     # M0 is four valve blocks coupled to the chamber/piston block only through p_ch (the pressure
     # force on a closed valve, (2.39)) and the strokes x_j (the flow areas, Table 2.4). These two
     # methods give each block's rows of `vector_field` from its own states and the coupling

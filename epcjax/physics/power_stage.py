@@ -15,7 +15,7 @@ def terminal_voltage(md, i, U_sup, stage: PowerStage, sm: Smoothing, released=Fa
     Args:
         md: PWM duty cycle [-] in [0, 1]; i: coil current [A]; U_sup: supply voltage [V].
         released: the current has already reached 0 since the last switch-off (HM3 held
-            exactly; used by the hard-mode event solver `epcjax.hybrid`, ignored when smooth).
+            exactly; used by the hard-mode event solver `epcjax.solvers._hybrid`, ignored when smooth).
 
     Table 2.2: HM1 (md > 0): u_term = md U_sup - r_DS i; HM2 (md = 0, i > 0, avalanche):
     u_term = U_sup - U_BR (about -47 V at 24 V); HM3 (md = 0, i = 0): u_term = 0.

@@ -20,7 +20,7 @@ def m0(out: Path) -> dict:
     import jax.numpy as jnp
     import numpy as np
 
-    from epcjax import sensitivity as sens
+    from epcjax.analysis import sensitivity as sens
 
     m0, pr, tight, fd_cfg = _m0_problem()
     res, wall = {}, {}
@@ -35,7 +35,7 @@ def m0(out: Path) -> dict:
              **{f"S_{k}": r.S for k, r in res.items()})  # fmt: skip
     # Identification of the same two UK parameters from M0's own noise-free outputs (2.69) on the
     # same horizon: the data and every fit evaluation go through the forward-mode executable above.
-    from epcjax import identify as idf
+    from epcjax.analysis import identify as idf
 
     t = time.perf_counter()
     nominal = dict(zip(pr.names, np.asarray(pr.nominal).tolist()))
@@ -51,7 +51,7 @@ def m0(out: Path) -> dict:
 
 def _m0_problem():
     import epcjax
-    from epcjax import sensitivity as sens
+    from epcjax.analysis import sensitivity as sens
 
     m0 = epcjax.make_model("m0")
     # The valves switch on at 50 ms: currents rise, armatures lift, the chamber starts to fill.
@@ -65,7 +65,7 @@ def m0_equation(out: Path) -> dict:
     """The M0 problem of `m0` by the sensitivity equation (4.38), Tsit5 1e-10."""
     import numpy as np
 
-    from epcjax import sensitivity as sens
+    from epcjax.analysis import sensitivity as sens
 
     _, pr, tight, _ = _m0_problem()
     t = time.perf_counter()
@@ -81,7 +81,7 @@ def m2(out: Path) -> dict:
     import numpy as np
 
     import epcjax
-    from epcjax import sensitivity as sens
+    from epcjax.analysis import sensitivity as sens
 
     sys.path.insert(0, str(Path(__file__).parent))
     from analysis_helpers import FD_TIGHT, GRAD_SCALE, N_SAVE, TIGHT, WORKING
@@ -111,7 +111,7 @@ def m1(out: Path) -> None:
     import numpy as np
 
     import epcjax
-    from epcjax import sensitivity as sens
+    from epcjax.analysis import sensitivity as sens
 
     sys.path.insert(0, str(Path(__file__).parent))
     from analysis_helpers import FD_TIGHT, M1_NAMES, N_SAVE_M1, TIGHT
@@ -132,7 +132,7 @@ def sharding(out: Path) -> dict:
     import numpy as np
 
     import epcjax
-    from epcjax.sweep import sweep
+    from epcjax.analysis.sweep import sweep
 
     devices = jax.devices()
     m2 = epcjax.make_model("m2")

@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from epcjax import identify as idf
-from epcjax import sensitivity as sens
-from epcjax import sweep as sw
+from epcjax.analysis import identify as idf
+from epcjax.analysis import sensitivity as sens
+from epcjax.analysis import sweep as sw
 
 
 @pytest.fixture(scope="module")

@@ -7,8 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from epcjax import identify as idf
-from epcjax.indices import l2_deviation
+from epcjax.analysis import identify as idf
+from epcjax.analysis.deviation import l2_deviation
 
 
 def test_m0_identification_recovers_truth_noise_free(worker):

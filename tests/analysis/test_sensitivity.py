@@ -11,7 +11,7 @@ from analysis_helpers import GRAD_SCALE, M1_NAMES, load_runs, span_error
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from epcjax import sensitivity as sens
+from epcjax.analysis import sensitivity as sens
 
 # Observed agreement is ~1e-8 (M2, M1) in units of the state's range per 100 % parameter change;
 # the bounds leave a factor of 100 for the finite differences' own error. A wrong term in the

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from epcjax import stability as stab
+from epcjax.analysis import stability as stab
 
 X_STAR = 6.071e-3  # (B.2)
 P_STAR = 2.8987e5

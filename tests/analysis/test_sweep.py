@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import epcjax
-from epcjax import sweep as sw
+from epcjax.analysis import sweep as sw
 
 
 def test_sweep_sharded_equals_unsharded(worker):

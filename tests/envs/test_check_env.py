@@ -27,7 +27,7 @@ def test_check_env_m0_and_one_step_of_physics():
     assert not info["failure"]
     assert info["actuations"] == 2 and info["air_kg"] > 0
     assert np.all(np.isfinite(obs)) and np.isfinite(r)
-    assert env.core.integrator_kind == "split"  # the M0 default (epcjax.split)
+    assert env.core.integrator_kind == "split"  # the M0 default (epcjax.solvers._waveform)
     # a plant the split scheme cannot integrate: truncated with info["failure"], finite numbers
     env._state = eqx.tree_at(lambda s: s.plant.chamber.V_d, env.state, np.nan)
     obs, r, te, tr, info = env.step(3)

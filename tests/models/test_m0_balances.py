@@ -7,7 +7,7 @@ import pytest
 
 import epcjax
 from epcjax.scenarios import M0_EXHAUSTED
-from epcjax.solve import evaluate_outputs
+from epcjax.solvers import evaluate_outputs
 from epcjax.scenarios import N_SWITCH, get_scenario
 from tests.conftest import N_SAVE
 

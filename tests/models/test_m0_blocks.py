@@ -1,4 +1,4 @@
-"""M0's block rates (the split scheme's pieces, `epcjax.split`) against the rows of `vector_field`."""
+"""M0's block rates (the split scheme's pieces, `epcjax.solvers._waveform`) against the rows of `vector_field`."""
 
 import jax
 import jax.numpy as jnp

@@ -1,5 +1,5 @@
-"""The Rosenbrock fast path of `epcjax.solve` (issue 6): its exact rewrites of the model
-evaluation (`epcjax._hotpath`), the M0 Jacobian structure, derivatives and the fixed-step scheme."""
+"""The Rosenbrock fast path of `epcjax.solve`: its exact rewrites of the model
+evaluation (`epcjax.solvers._prepare`), the M0 Jacobian structure, derivatives and the fixed-step scheme."""
 
 from __future__ import annotations
 
@@ -12,16 +12,16 @@ import numpy as np
 import pytest
 
 import epcjax
-from epcjax import _hotpath
+from epcjax.solvers import _prepare as _hotpath
 from epcjax.characteristic import PchipTable
 from epcjax.models.base import PlantModel
 
 
 def _jit(fn):
     """jax.jit with the compiler options `epcjax.solve` uses on the CPU (half the compile time)."""
-    from epcjax.solve import _CPU_COMPILER_OPTIONS
+    from epcjax.solvers import CPU_COMPILER_OPTIONS
 
-    return jax.jit(fn, compiler_options=_CPU_COMPILER_OPTIONS if jax.default_backend() == "cpu" else None)
+    return jax.jit(fn, compiler_options=CPU_COMPILER_OPTIONS if jax.default_backend() == "cpu" else None)
 
 
 def test_fast_pchip_is_the_table():
@@ -101,7 +101,7 @@ def test_metered_plant_jacobian_structure(model):
     pattern plus the meter rows, with as many colours as the inner plant (the meter columns are
     zero): the pattern contains every nonzero of jacfwd, the colouring is valid, the coloured
     finite-difference Jacobian equals the dense one, and the meters keep the plant autonomous."""
-    from epcjax._rosenbrock import _fd_jacobian
+    from epcjax.solvers._rosenbrock import _fd_jacobian
     from epcjax.control.loop import Metered
     from epcjax.inputs import DutySchedule
 
@@ -193,7 +193,7 @@ def test_ros34pw2_order_and_dense_output():
     """ROS34PW2 (the W-method, tableau converted from its (alpha, Gamma) form): third order in
     fixed steps on a forced van der Pol oscillator, and its cubic dense output as accurate
     between the steps as the steps themselves (adaptive, against an rtol 1e-12 Rodas5P run)."""
-    from epcjax import _rosenbrock as R
+    from epcjax.solvers import _rosenbrock as R
 
     z0, ts = jnp.asarray([2.0, 0.0]), jnp.linspace(0.0, 1.0, 41)
     kw = dict(pcoeff=0.0, icoeff=1.0, max_steps=200_000)
@@ -215,7 +215,7 @@ def test_ros34pw2_order_and_dense_output():
 
 def _vdp_mu_loss(mu, kind, checkpoints):
     """sum of x over an output grid of a forced van der Pol run (Rodas5P, rtol 1e-10, ~170 steps)."""
-    from epcjax import _rosenbrock as R
+    from epcjax.solvers import _rosenbrock as R
 
     def rhs(t_start, t_stop):
         return lambda t, z: jnp.stack([z[1], mu * (1.0 - z[0] ** 2) * z[1] - z[0] + jnp.sin(t)])
@@ -229,7 +229,7 @@ def test_reverse_replays_the_steps():
     """Reverse mode equals forward mode to rounding when the backward pass recomputes the steps
     from 16 checkpoints (online treeverse; with every step kept, the default, nothing is
     recomputed: test_derivatives_forward_and_reverse). The recomputed steps are compiled differently from the forward pass (last-bit differences);
-    without the quantised step sizes of `epcjax._rosenbrock._quantise` the replay took other steps
+    without the quantised step sizes of `epcjax.solvers._rosenbrock._quantise` the replay took other steps
     and this gradient was off by ~1e-5 (M0 clutching: up to 23 %; docs/performance.md)."""
     g_fwd = float(jax.jit(jax.jacfwd(lambda m: _vdp_mu_loss(m, "lax", None)))(5.0))
     g_rev = float(jax.jit(jax.grad(lambda m: _vdp_mu_loss(m, "checkpointed", 16)))(5.0))
@@ -242,7 +242,7 @@ def test_vmapped_reverse_mode_with_lanes_finishing_apart():
     result discarded); with a zero step there, the select's zero cotangent met infinite
     intermediates and the shared parameter's gradient was NaN (2026-12-18; `_rosenbrock.integrate`
     now gives such a lane a finite trial step)."""
-    from epcjax import _rosenbrock as R
+    from epcjax.solvers import _rosenbrock as R
 
     def loss(mu, amp):
         def rhs(t_start, t_stop):
@@ -264,7 +264,7 @@ def test_vmapped_reverse_mode_with_lanes_finishing_apart():
 
 def test_quantised_step_sizes():
     """`_quantise` rounds down to H_BITS significant bits, idempotent and within 2^(1-H_BITS)."""
-    from epcjax import _rosenbrock as R
+    from epcjax.solvers import _rosenbrock as R
 
     h = jnp.asarray(np.random.default_rng(0).uniform(1e-9, 1e-2, 1000))
     q = R._quantise(h)
@@ -305,7 +305,7 @@ def test_bad_fixed_steps_rejected():
         epcjax.SolverConfig(solver="kvaerno5", fixed_steps=4)
     with pytest.raises(ValueError, match="fixed_steps"):
         epcjax.SolverConfig(solver="rodas5p", fixed_steps=-1)
-    # M0: fixed Rosenbrock steps diverge on its valve contacts (epcjax._hotpath.FIXED_STEP_UNSAFE)
+    # M0: fixed Rosenbrock steps diverge on its valve contacts (epcjax.solvers._prepare.FIXED_STEP_UNSAFE)
     setup = epcjax.get_scenario("clutching").setup("m0")
     with pytest.raises(ValueError, match="fixed_steps=4 is not supported for M0"):
         epcjax.solve(epcjax.make_model("m0"), setup.inputs, setup.y0, 0.005, n_save=2,
@@ -326,47 +326,47 @@ def _with_options(fj) -> bool:
 
 def test_solve_compiler_options_per_path():
     """The Rosenbrock fast path compiles with XLA's defaults, the diffrax paths with the
-    elemental emitters (`epcjax.solve._solve_options`)."""
+    elemental emitters (`epcjax.solvers.solve_options`)."""
     import importlib
 
-    solve_mod = importlib.import_module("epcjax.solve")
+    solve_mod = importlib.import_module("epcjax.solvers")
     args = (None, None, None, 0.0, 1.0, None)
-    assert solve_mod._solve_options(*args, epcjax.SolverConfig(), False) == {}
+    assert solve_mod.solve_options(*args, epcjax.SolverConfig(), False) == {}
     for cfg, progress in ((epcjax.SolverConfig(solver="kvaerno5"), False), (epcjax.SolverConfig(), True),
                           (epcjax.SolverConfig(adjoint="direct"), False)):  # fmt: skip
-        assert solve_mod._solve_options(*args, cfg, progress) == solve_mod._CPU_COMPILER_OPTIONS
-    assert solve_mod._solve_options(*args, epcjax.SolverConfig(), False, object()) == solve_mod._CPU_COMPILER_OPTIONS
+        assert solve_mod.solve_options(*args, cfg, progress) == solve_mod.CPU_COMPILER_OPTIONS
+    assert solve_mod.solve_options(*args, epcjax.SolverConfig(), False, object()) == solve_mod.CPU_COMPILER_OPTIONS
 
 
 def test_filter_jit_compiler_options_fail_safe(monkeypatch):
-    """`epcjax.solve._FilterJit` (compiler options through the private jax._src.core
+    """`epcjax.solvers.FilterJit` (compiler options through the private jax._src.core
     trace_state_clean) gives the right result on every path: top level with options, nested in a
     jit/vmap, without the private function, with that function misreporting a nested call as top
     level, and with an option XLA does not know."""
     import importlib
 
-    solve_mod = importlib.import_module("epcjax.solve")
-    _FilterJit = solve_mod._FilterJit
+    jit_mod = importlib.import_module("epcjax.solvers._jit")
+    FilterJit = jit_mod.FilterJit
 
-    assert solve_mod._FilterJit._top_level()  # the private function exists in this JAX
+    assert FilterJit._top_level()  # the private function exists in this JAX
     m, x = _Gain(jnp.asarray(3.0)), jnp.arange(4.0)
-    f = _FilterJit(_double)
+    f = FilterJit(_double)
     assert np.array_equal(f(m, x), 3.0 * x) and not f.options_disabled
     assert _with_options(f)  # the options jit was used at the top level
     assert np.array_equal(jax.jit(lambda k: f(_Gain(k), x))(2.0), 2.0 * x)
     assert np.array_equal(jax.vmap(lambda k: f(_Gain(k), x))(jnp.ones(2)), np.ones((2, 1)) * x)
 
-    monkeypatch.setattr(solve_mod, "_TRACE_STATE_CLEAN", ("jax._src.core", "no_such_function"))
-    g = _FilterJit(_double)  # the private API gone: no options, same result
+    monkeypatch.setattr(jit_mod, "TRACE_STATE_CLEAN", ("jax._src.core", "no_such_function"))
+    g = FilterJit(_double)  # the private API gone: no options, same result
     assert np.array_equal(g(m, x), 3.0 * x) and not _with_options(g)
     monkeypatch.undo()
 
-    monkeypatch.setattr(_FilterJit, "_top_level", staticmethod(lambda: True))  # nested seen as top level
-    h = _FilterJit(_double)
+    monkeypatch.setattr(FilterJit, "_top_level", staticmethod(lambda: True))  # nested seen as top level
+    h = FilterJit(_double)
     assert np.array_equal(jax.jit(lambda k: h(_Gain(k), x))(2.0), 2.0 * x) and h.options_disabled
     monkeypatch.undo()
 
-    bad = _FilterJit(_double, options={"xla_option_that_does_not_exist": True})
+    bad = FilterJit(_double, options={"xla_option_that_does_not_exist": True})
     assert np.array_equal(bad(m, x), 3.0 * x) and bad.options_disabled
     with pytest.raises(TypeError):  # errors of the function itself are not swallowed
-        _FilterJit(lambda m, x: m.k * x + "a")(m, x)
+        FilterJit(lambda m, x: m.k * x + "a")(m, x)

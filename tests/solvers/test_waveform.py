@@ -1,4 +1,4 @@
-"""`epcjax.split.split_interval` (M0's valve blocks apart from the chamber/piston block) against a
+"""`epcjax.solvers._waveform.split_interval` (M0's valve blocks apart from the chamber/piston block) against a
 tight monolithic solve, the mass balance of its meters, failure reporting and input checks.
 
 One compilation of each: the split interval (tolerances are traced leaves) and the monolithic
@@ -13,7 +13,7 @@ import pytest
 
 import epcjax
 from epcjax.control.loop import ValveCommand, rest_state
-from epcjax.split import grid_intervals, hermite, split_interval
+from epcjax.solvers._waveform import grid_intervals, hermite, split_interval
 
 TS = 5e-3
 N_SUB = 5

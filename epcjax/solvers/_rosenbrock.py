@@ -28,7 +28,7 @@ Step control: the PID controller of diffrax (``pcoeff``, ``icoeff``; the I contr
 default), with the factor limited to ``[FACMIN, FACMAX]`` and no growth on the step after a
 rejection (Hairer's rule; removes the reject/accept ping-pong at the valve impacts). Steps land
 exactly on the input's switching instants, and every stage of a step sees the input of that
-step (`epcjax._hotpath.hold`). The outputs on ``ts`` come from the dense output.
+step (`epcjax.solvers._prepare.hold`). The outputs on ``ts`` come from the dense output.
 
 A second family for derivatives: the W-method ROS34PW2 (order 3, `_ros34pw2`), whose order
 holds for any matrix in W; its Jacobian is therefore held constant for AD (`Tableau.w_method`),

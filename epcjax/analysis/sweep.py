@@ -37,10 +37,10 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from . import params as P
-from .models.base import PlantModel
-from .sensitivity import _plain_batch, check_names, make_problem
-from .solve import SolverConfig, result_message
+from .. import params as P
+from ..models.base import PlantModel
+from .sensitivity import plain_batch, check_names, make_problem
+from ..solvers import SolverConfig, result_message
 
 MANIFEST = "manifest.json"
 
@@ -109,7 +109,7 @@ class SweepResult:
 
     def save(self, out: str | Path) -> list[Path]:
         """``out/sweep.npz`` (arrays, axes and coordinates) and ``out/sweep.json`` (labels, failures)."""
-        from .io import write_json
+        from ..io import write_json
 
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
@@ -315,7 +315,7 @@ def sweep(
                     continue
         padded = np.concatenate([idx, np.repeat(idx[-1:], chunk - n_real)])
         start = time.perf_counter()
-        traj = _plain_batch(problem, _global_batch(lam[padded], sharding), config)
+        traj = plain_batch(problem, _global_batch(lam[padded], sharding), config)
         out_devices = len(traj.y.sharding.device_set)
         yc = _gather(traj.y)[:n_real]
         cc = _gather(traj.result_code)[:n_real]

@@ -31,7 +31,7 @@ is ~1 um / 20 Pa over 40-step rollouts.
 
 Why hand-written: the waveform relaxation over blocks with their own step sizes is not in
 diffrax (its multi-term solvers share one step sequence); the blocks' steps are
-`epcjax._rosenbrock.integrate`, the package's Rosenbrock loop.
+`epcjax.solvers._rosenbrock.integrate`, the package's Rosenbrock loop.
 
 Differentiable like `epcjax.solve`: ``config.adjoint="forward"`` runs the blocks' loops for
 forward-mode AD, the default ``"recursive"`` the checkpointed loops for reverse mode (the step
@@ -45,9 +45,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from . import _hotpath, _rosenbrock
-from .models.m0 import M0
-from .solve import ROSENBROCK, SolverConfig
+from ..models.m0 import M0
+from . import _prepare, _rosenbrock
+from ._config import ROSENBROCK, SolverConfig
 
 GRID = 64  # default grid intervals per interval for the valve strokes (docs/performance.md)
 
@@ -127,7 +127,7 @@ def split_interval(
         raise ValueError(f"sweeps must be >= 1, got {sweeps}")
     if n_sub < 1:
         raise ValueError(f"n_sub must be >= 1, got {n_sub}")
-    model = _hotpath.prepare_model(model)
+    model = _prepare.prepare_model(model)
     n_m = 4 if meters else 0
     y0 = jnp.asarray(y0, float)
     if y0.shape != (16 + n_m,):

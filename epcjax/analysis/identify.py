@@ -13,7 +13,7 @@
 
 How the fit works. The parameters are fitted in log coordinates theta = log(lambda / lambda_0)
 (positive, unit-free). Each evaluation runs the forward-mode sensitivity solve of
-`epcjax.sensitivity` once: it gives the residual r and its Jacobian J = dr/dtheta together.
+`epcjax.analysis.sensitivity` once: it gives the residual r and its Jacobian J = dr/dtheta together.
 The loss is 0.5 |r|^2; its gradient J^T r feeds ``optax.lbfgs`` (with its zoom line search). Two
 choices keep the fit affordable on a CPU:
 
@@ -23,7 +23,7 @@ choices keep the fit affordable on a CPU:
    even when the parameters differ in sensitivity by orders of magnitude.
 2. *One compilation.* The loss enters optax's jitted update through ``jax.pure_callback`` (with a
    ``custom_jvp`` carrying J^T r), so the expensive simulation is compiled once - the same
-   executable as `epcjax.sensitivity`'s forward mode - instead of once per call site inside
+   executable as `epcjax.analysis.sensitivity`'s forward mode - instead of once per call site inside
    the line search.
 
 Uncertainty: at the optimum Cov(theta) = (J^T J)^-1 with r whitened by the noise sigma, so
@@ -46,12 +46,12 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from .indices import l2_deviation
-from .inputs import DutySchedule
-from .models.base import PlantModel
-from .scenarios import M0_EXHAUSTED, N_SWITCH
-from .sensitivity import Problem, _forward, _with_adjoint, check_names
-from .solve import SolverConfig
+from .deviation import l2_deviation
+from ..inputs import DutySchedule
+from ..models.base import PlantModel
+from ..scenarios import M0_EXHAUSTED, N_SWITCH
+from .sensitivity import Problem, forward_jacobian, with_adjoint, check_names
+from ..solvers import SolverConfig
 
 # Table A.1, confidence UK (unknown), as MODEL.md symbols.
 UNKNOWN = ("alpha", "R_mag", "c_v", "k_v", "k_ht", "A_ht", "mu_pst", "k_pst", "c_pst")
@@ -91,7 +91,7 @@ def model_outputs(model: PlantModel, y):
     """The measured outputs of ``model`` along a trajectory ``y`` (n_t, n): (2.69) for M0,
     [p_ch, x_pst] for M1/M2. Returns (n_t, n_y)."""
     if model.name == "m0":
-        from .models.m0 import measured_outputs
+        from ..models.m0 import measured_outputs
 
         return jax.vmap(lambda yy: measured_outputs(yy, model.params))(y)
     return jnp.stack([y[:, 0], y[:, 2]], axis=-1)
@@ -149,14 +149,14 @@ def synthetic_dataset(problem: Problem, truth: dict[str, float], *, noise: bool 
                       config: SolverConfig | None = None) -> Dataset:  # fmt: skip
     """Outputs of ``problem.model`` with the parameters ``truth`` (SI values, by symbol), plus
     Gaussian noise of `OUTPUT_SIGMA` (Table 2.7) unless ``noise=False``."""
-    from . import params as P
+    from .. import params as P
 
     names = tuple(truth)
     check_names(names)
     model = eqx.tree_at(lambda m: m.params, problem.model, P.replace(problem.model.params, **truth))
     pr = eqx.tree_at(lambda q: q.model, problem, model)
     # The primal output of the forward-mode solve is the plain solution: reuse its executable.
-    _, traj = _forward(pr, pr.nominal, _with_adjoint(config, "forward"))
+    _, traj = forward_jacobian(pr, pr.nominal, with_adjoint(config, "forward"))
     traj.check("synthetic data")
     y = np.asarray(model_outputs(model, traj.y))
     onames = output_names(model)
@@ -182,7 +182,7 @@ def _residual_jacobian(residual, problem: Problem, lam, y, S):
 
 def residual_and_jacobian(problem: Problem, residual, lam, config: SolverConfig):
     """(r, dr/dlambda (N, p), result code) by one forward-mode sensitivity solve."""
-    S, traj = _forward(problem, jnp.asarray(lam, dtype=float), _with_adjoint(config, "forward"))
+    S, traj = forward_jacobian(problem, jnp.asarray(lam, dtype=float), with_adjoint(config, "forward"))
     r, J = _residual_jacobian(residual, problem, jnp.asarray(lam, dtype=float), traj.y, S)
     return np.asarray(r), np.asarray(J), int(traj.result_code)
 
@@ -352,7 +352,7 @@ def fit(
             raise ValueError(f"{where} must be finite and > 0 (fit works in log coordinates "
                              f"lambda = lambda_0 exp(theta)), got {float(v)!r}")  # fmt: skip
     fidx = np.asarray([names.index(n) for n in free], dtype=int)
-    config = _with_adjoint(config, "forward")
+    config = with_adjoint(config, "forward")
     start = time.perf_counter()
     n_eval = [0]
 
@@ -484,5 +484,5 @@ def l2_indices(t, y_ref, y, names: Sequence[str]) -> dict[str, float]:
 
 def simulate_outputs(problem: Problem, lam, config: SolverConfig | None = None) -> np.ndarray:
     """Outputs (n_t, n_y) of the problem's model at ``lam``."""
-    S, traj = _forward(problem, jnp.asarray(lam, dtype=float), _with_adjoint(config, "forward"))
+    S, traj = forward_jacobian(problem, jnp.asarray(lam, dtype=float), with_adjoint(config, "forward"))
     return np.asarray(model_outputs(problem.model_at(jnp.asarray(lam, dtype=float)), traj.y))

@@ -24,8 +24,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from .characteristic import LoadCharacteristic, PchipTable
-from .inputs import DutySchedule, IdealValveFlow, Input, MassFlowSchedule
+from ..characteristic import LoadCharacteristic, PchipTable
+from ..inputs import DutySchedule, IdealValveFlow, Input, MassFlowSchedule
 
 
 class FastPchip(LoadCharacteristic):
@@ -111,8 +111,8 @@ def hold(inputs: Input, t) -> Input | None:
 def time_independent(model, inputs: Input) -> bool:
     """Whether dy/dt does not depend on t explicitly within a step (the Rosenbrock stages then
     need no df/dt): the package's plants under an input `hold` knows, or a `MaxMassFlow`."""
-    from .inputs import MaxMassFlow
-    from .models import M0, M1, M2
+    from ..inputs import MaxMassFlow
+    from ..models import M0, M1, M2
 
     if _meter_like(model) is not None:  # the meters' rates depend on t only as the plant's do
         return time_independent(model.inner, inputs)
@@ -214,7 +214,7 @@ def _with_meters(inner: "Sparsity | None", n_inner: int, like: int, n_meters: in
 
 def jacobian_sparsity(model):
     """The known `Sparsity` of ``model``'s Jacobian (M0; a metered M0 or M1), or ``None`` (dense)."""
-    from .models import M0
+    from ..models import M0
 
     if type(model) is M0:
         return _m0_sparsity()

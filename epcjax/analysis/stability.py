@@ -41,9 +41,9 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from . import params as P
-from .characteristic import load_force_fl2
-from .models.m2 import M2
+from .. import params as P
+from ..characteristic import load_force_fl2
+from ..models.m2 import M2
 
 STABLE, MARGINAL, UNSTABLE = 0, 1, 2
 CLASS_NAMES = ("stable", "marginal", "unstable")
@@ -405,7 +405,7 @@ _COLORS = {STABLE: "k", MARGINAL: "tab:orange", UNSTABLE: "tab:red"}
 def figure_4_1(emap: EquilibriumMap, path: str | Path, title: str = "") -> Path:
     """3-D scatter like Fig. 4.1: equilibria over (x_pst, p_ch) with V_d on the third axis, plus
     a (V_d, x_pst) class map."""
-    from .plots import _plt, save
+    from ..plots import _plt, save
 
     plt = _plt()
     fig = plt.figure(figsize=(13, 5.2))
@@ -439,7 +439,7 @@ def pitchfork_figure(model: M2, study: dict, path: str | Path, V_d_curves: Seque
     """Left: equilibrium stroke vs gas mass for several V_d (solid stable, dashed unstable).
     Middle: number of equilibria over (gas mass, V_d) with the fold lines and the cusp.
     Right (if ``sims``): closed-valve M2 runs started on both sides of an unstable equilibrium."""
-    from .plots import _plt, save
+    from ..plots import _plt, save
 
     plt = _plt()
     ncol = 3 if sims else 2

@@ -37,12 +37,12 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from . import params as P
-from ._validate import is_concrete
-from .inputs import Input, adapt_to_model
-from .models.base import PlantModel
-from .solve import SolverConfig, Trajectory, solve
-from .solve import _FilterJit as _jit  # equinox.filter_jit semantics plus the solve's CPU compiler options
+from .. import params as P
+from ..validation import is_concrete
+from ..inputs import Input, adapt_to_model
+from ..models.base import PlantModel
+from ..solvers import SolverConfig, Trajectory, solve
+from ..solvers import FilterJit  # equinox.filter_jit semantics plus the solve's CPU compiler options
 
 # Fig. 4.2 / (4.39): the parameters and disturbances of the thesis' sensitivity analysis.
 FIG42_PARAMS: tuple[str, ...] = ("A_pst", "T_amb", "V_d", "k_pst", "m_pst", "p_amb")
@@ -116,7 +116,7 @@ def make_problem(
     n_save: int = 201,
 ) -> Problem:
     """A `Problem` for a named scenario of MODEL.md 6 (``t0``/``t1`` cut a part of it) [s]."""
-    from .scenarios import get_scenario
+    from ..scenarios import get_scenario
 
     names = check_names(names)
     setup = get_scenario(scenario).setup(model.name)
@@ -141,7 +141,7 @@ def canonical_input(inputs: Input) -> Input:
     """`MaxMassFlow` (whose direction is static) as the equal `IdealValveFlow` of all valves of
     one direction fully open: sigma_max = (A_eff,s + A_eff,b) xi_l, sigma_min = -(A_eff,s +
     A_eff,b) xi_e (Section 5.3.2, (3.17)). Both directions then share one compiled solve."""
-    from .inputs import DutySchedule, IdealValveFlow, MaxMassFlow
+    from ..inputs import DutySchedule, IdealValveFlow, MaxMassFlow
 
     if isinstance(inputs, MaxMassFlow):
         md = [1.0, 1.0, 0.0, 0.0] if inputs.direction == 1 else [0.0, 0.0, 1.0, 1.0]
@@ -155,18 +155,18 @@ def trajectory(problem: Problem, lam, config: SolverConfig) -> Trajectory:
                  ts=problem.ts, config=config, throw=False)  # fmt: skip
 
 
-def _with_adjoint(config: SolverConfig | None, adjoint: str) -> SolverConfig:
+def with_adjoint(config: SolverConfig | None, adjoint: str) -> SolverConfig:
     config = SolverConfig() if config is None else config
     return config if config.adjoint == adjoint else dataclasses.replace(config, adjoint=adjoint)
 
 
-@_jit
-def _plain_batch(problem: Problem, lams, config: SolverConfig) -> Trajectory:
+@FilterJit
+def plain_batch(problem: Problem, lams, config: SolverConfig) -> Trajectory:
     return jax.vmap(lambda lam: trajectory(problem, lam, config))(lams)
 
 
-@_jit
-def _forward(problem: Problem, lam, config: SolverConfig):
+@FilterJit
+def forward_jacobian(problem: Problem, lam, config: SolverConfig):
     def f(l):
         tr = trajectory(problem, l, config)
         return tr.y, tr
@@ -174,8 +174,8 @@ def _forward(problem: Problem, lam, config: SolverConfig):
     return jax.jacfwd(f, has_aux=True)(lam)  # (S (n_t, n, p), Trajectory)
 
 
-@_jit
-def _reverse(problem: Problem, lam, config: SolverConfig):
+@FilterJit
+def reverse_jacobian(problem: Problem, lam, config: SolverConfig):
     def f(l):
         tr = trajectory(problem, l, config)
         return tr.y, tr
@@ -250,7 +250,7 @@ class SensitivityODE(eqx.Module):
         return jnp.concatenate([fx, dS.reshape(-1)])
 
 
-@_jit
+@FilterJit
 def _equation(problem: Problem, lam, config: SolverConfig) -> Trajectory:
     n, p = problem.model.n_states, len(problem.names)
     aug = SensitivityODE(base=problem.model_at(lam), inner=problem.inputs, lam=lam, names=problem.names)
@@ -292,7 +292,7 @@ class SensitivityResult:
 
     def save(self, out: str | Path) -> list[Path]:
         """``out/sensitivity.npz`` (t, S, y, lam, state_names, param_names) and ``out/normed.json``."""
-        from .io import write_json
+        from ..io import write_json
 
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
@@ -313,7 +313,7 @@ def _result(problem, traj, S, lam, method, wall) -> SensitivityResult:
 
 def _check(problem: Problem, res: SensitivityResult) -> SensitivityResult:
     if res.result_code != 0:
-        from .solve import result_message
+        from ..solvers import result_message
 
         raise RuntimeError(
             f"{problem.model.name.upper()} {res.method} sensitivity (t0 = {float(problem.t0)} s, t1 = "
@@ -339,12 +339,12 @@ def sensitivity(problem: Problem, method: str = "forward", config: SolverConfig 
         raise ValueError(f"lam needs shape ({len(problem.names)},) for {problem.names}, got {lam.shape}")
     start = time.perf_counter()
     if method == "forward":
-        S, traj = _forward(problem, lam, _with_adjoint(config, "forward"))
+        S, traj = forward_jacobian(problem, lam, with_adjoint(config, "forward"))
     elif method == "reverse":
-        S, traj = _reverse(problem, lam, _with_adjoint(config, "recursive"))
+        S, traj = reverse_jacobian(problem, lam, with_adjoint(config, "recursive"))
     elif method == "equation":
         n, p = problem.model.n_states, len(problem.names)
-        aug = _equation(problem, lam, _with_adjoint(config, "recursive"))
+        aug = _equation(problem, lam, with_adjoint(config, "recursive"))
         traj = Trajectory(t=aug.t, y=aug.y[:, :n], y_final=aug.y_final[:n], result_code=aug.result_code,
                           t_reached=aug.t_reached, num_steps=aug.num_steps, num_accepted=aug.num_accepted,
                           num_rejected=aug.num_rejected, model_name=problem.model.name,
@@ -377,10 +377,10 @@ def finite_difference(problem: Problem, config: SolverConfig | None = None, *, l
     lams = jnp.concatenate([lam[None] + E, lam[None] - E, lam[None]])  # (2p + 1, p), centre last
     start = time.perf_counter()
     if primal == "plain":
-        batch = _plain_batch(problem, lams, _with_adjoint(config, "recursive"))
+        batch = plain_batch(problem, lams, with_adjoint(config, "recursive"))
     elif primal == "forward":
-        cfg = _with_adjoint(config, "forward")
-        batch = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[_forward(problem, l, cfg)[1] for l in lams])
+        cfg = with_adjoint(config, "forward")
+        batch = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[forward_jacobian(problem, l, cfg)[1] for l in lams])
     else:
         raise ValueError(f"primal must be 'plain' or 'forward', got {primal!r}")
     ys = batch.y
@@ -400,10 +400,10 @@ def gradient(problem: Problem, objective: Callable[[Trajectory], Array], config:
     lam = problem.nominal if lam is None else jnp.asarray(lam, dtype=float)
     if lam.shape != (len(problem.names),):
         raise ValueError(f"lam needs shape ({len(problem.names)},) for {problem.names}, got {lam.shape}")
-    return _value_and_grad(problem, objective, lam, _with_adjoint(config, "recursive"))
+    return _value_and_grad(problem, objective, lam, with_adjoint(config, "recursive"))
 
 
-@_jit
+@FilterJit
 def _value_and_grad(problem, objective, lam, config):
     return jax.value_and_grad(lambda l: objective(trajectory(problem, l, config)))(lam)
 
@@ -481,7 +481,7 @@ def kendall_tau(order_a: Sequence[str], order_b: Sequence[str]) -> float:
 
 def figure_4_2(results: dict[str, SensitivityResult], path: str | Path, title: str = "") -> Path:
     """Bar plot like Fig. 4.2: normed sensitivity [%] of each state per parameter, one panel per run."""
-    from .plots import _plt, save
+    from ..plots import _plt, save
 
     plt = _plt()
     n = len(results)

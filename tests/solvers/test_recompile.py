@@ -1,6 +1,6 @@
 """No recompilation for new parameter values, initial states, input schedules, horizons or
 tolerances (issue 6): `equinox.debug.assert_max_traces` on the solve, and the jit cache of the
-real entry point `epcjax.solve._solve_jit` does not grow."""
+real entry point `epcjax.solve.solve_jit` does not grow."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import numpy as np
 import epcjax
 from epcjax.inputs import adapt_to_model
 
-solve_mod = importlib.import_module("epcjax.solve")
+solve_mod = importlib.import_module("epcjax.solvers")
 T1 = 0.08  # past the first switching instant at 0.05 s
 
 
@@ -44,7 +44,7 @@ def _variants(name):
 def test_solve_traces_once():
     """M1 (M2 shares its code path; M0 costs a 10 s compile more and is covered by the same
     static/traced split of `_solve_impl`'s arguments)."""
-    traced = eqx.filter_jit(eqx.debug.assert_max_traces(solve_mod._solve_impl, max_traces=1))
+    traced = eqx.filter_jit(eqx.debug.assert_max_traces(importlib.import_module("epcjax.solvers._integrate")._solve_impl, max_traces=1))
     for model, inputs, y0, t1, cfg in _variants("m1"):
         inputs = adapt_to_model(inputs, model)
         ts = jnp.linspace(0.0, t1, 9)
@@ -53,12 +53,12 @@ def test_solve_traces_once():
 
 
 def _compilations() -> int:
-    """Compilations over every jit `_solve_jit` holds (with and without compiler options)."""
-    return sum(fn._cache_size() for fn in solve_mod._solve_jit._jitted.values())
+    """Compilations over every jit `solve_jit` holds (with and without compiler options)."""
+    return sum(fn._cache_size() for fn in solve_mod.solve_jit._jitted.values())
 
 
 def test_public_solve_does_not_recompile():
-    """epcjax.solve outside jit: one compilation of `_solve_jit` for all the value changes."""
+    """epcjax.solve outside jit: one compilation of `solve_jit` for all the value changes."""
     variants = _variants("m2")
     model, inputs, y0, t1, cfg = variants[0]
     epcjax.solve(model, inputs, y0, t1, n_save=9, config=cfg)
@@ -76,7 +76,7 @@ def test_hybrid_friction_decision_does_not_recompile(monkeypatch):
     """The hard-mode (hybrid) solve decides stick or slip at every phase start through a jitted
     force evaluation; a phase start time passed as a Python float was static to equinox's
     filter_jit, so every phase recompiled it (~1 s each; 30 s of a 1.4 s clutching run)."""
-    hybrid = importlib.import_module("epcjax.hybrid")
+    hybrid = importlib.import_module("epcjax.solvers._hybrid")
     traces = []
 
     def counting(model, inputs, t, y):

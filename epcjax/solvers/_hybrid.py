@@ -33,8 +33,10 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from .models.m0 import SLIP, STICK, HybridMode
-from .solve import SolverConfig, Trajectory, _solve_jit
+from ..models.m0 import SLIP, STICK, HybridMode
+from ._config import SolverConfig
+from ._integrate import solve_jit
+from ._trajectory import Trajectory
 
 V_TOL = 1e-9  # m/s: a slip phase ends once the velocity has reversed by this much
 F_TOL = 1e-6  # N: a stick phase ends once |F_applied| exceeds F_c by this much
@@ -123,7 +125,7 @@ def solve_hybrid(model, inputs, y0, t0, t1, ts, config: SolverConfig, *, progres
             friction, direction = _friction_at_rest(model, inputs, t_start, y)
         mode = _modes_at(model, inputs, t_start, y, friction, direction)
         phase_model = eqx.tree_at(lambda m: m.mode, model, mode)
-        seg = _solve_jit(phase_model, inputs, jnp.asarray(y), jnp.asarray(t_start), jnp.asarray(t_end_phase),
+        seg = solve_jit(phase_model, inputs, jnp.asarray(y), jnp.asarray(t_start), jnp.asarray(t_end_phase),
                          jnp.asarray(np.clip(ts_np, t_start, t_end_phase)), config, False, PHASE_EVENT)  # fmt: skip
         seg_code, t_end = int(seg.result_code), float(seg.t_reached)
         steps += int(seg.num_steps)
