@@ -187,7 +187,7 @@ def main(argv=None) -> dict:
     g_err = {s: float(np.max(np.abs((grads[s] - g_fd) * lam_np)) / np.max(np.abs(g_fd * lam_np)))
              if np.all(np.isfinite(grads[s])) else float("nan") for s in SOLVERS}  # fmt: skip
     # reverse against forward mode through the same discretisation: equal to rounding when the
-    # backward pass replays the forward steps (epcjax.solvers._rosenbrock._quantise)
+    # backward pass replays the forward steps (the quantised step sizes of epcjax.solvers.StepControl)
     def rel_g(a, b):
         return float(np.max(np.abs((a - b) * lam_np)) / np.max(np.abs(b * lam_np)))
 

@@ -47,11 +47,10 @@ from _common import machine, write
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from envs.core import TS, ClutchCore  # noqa: E402
 
-from epcjax.solvers import _prepare as _hotpath, _rosenbrock  # noqa: E402
-from epcjax.control.loop import Metered  # noqa: E402
+from epcjax.solvers import _fused, _prepare, _rosenbrock  # noqa: E402
+from epcjax.models import Metered  # noqa: E402
 from epcjax.inputs import DutySchedule  # noqa: E402
 from epcjax.models.m0 import M0  # noqa: E402
-from epcjax.solvers import ROSENBROCK  # noqa: E402
 
 TARGET = 1e4  # env steps/s at batch 1024 (issue 6)
 
@@ -109,13 +108,13 @@ def part_costs(core: ClutchCore, params, batch: int, iters: int, rounds: int) ->
     _, st = jax.vmap(core.reset, in_axes=(0, None))(keys, params)
     plant0 = Metered(core.plant_model(core.default_params().plant, params.smoothing))
     scale = jnp.asarray(plant0.state_scale)
-    sparsity = _hotpath.jacobian_sparsity(plant0)
+    sparsity = plant0.jacobian_sparsity()
     duty = jnp.tile(jnp.array([1.0, 1.0, 0.0, 0.0]), (batch, 1))  # both load valves switched on
-    gamma = float(ROSENBROCK[params.config.solver].gamma)
+    gamma = float(params.config.solver.tableau.gamma)
     h = 1e-5  # s: a typical step inside a valve transient
 
     def f_of(plant_p, d):
-        fast = _hotpath.prepare_model(Metered(core.plant_model(plant_p, params.smoothing)))
+        fast = _prepare.prepare_model(Metered(core.plant_model(plant_p, params.smoothing)))
         u = DutySchedule.constant(d, allow_ic1=True)
         return lambda t, z: fast.vector_field(t, z * scale, u(t, z * scale, fast)) / scale
 
@@ -135,7 +134,7 @@ def part_costs(core: ClutchCore, params, batch: int, iters: int, rounds: int) ->
         return f_of(p, d)(0.0, z)
 
     def jac(p, d, z):
-        f0, J = _rosenbrock._fd_jacobian(f_of(p, d), 0.0, z, sparsity)
+        f0, J = _rosenbrock.fd_jacobian(f_of(p, d), 0.0, z, sparsity)
         return f0 + jnp.sum(J, axis=1)  # every entry used: nothing is dead code
 
     def inv(p, d, z):
@@ -182,9 +181,9 @@ def valve_block(params, batch: int, rounds: int, which: int = 0) -> dict:
 
             return f
 
-        res = _rosenbrock.integrate(
+        res = _fused.integrate(
             step_rhs, jnp.zeros(3), 0.0, TS, jnp.array([TS]), jnp.array([t_off]), rtol=cfg.rtol, atol=cfg.atol,
-            dt0=cfg.dt0, pcoeff=cfg.pcoeff, icoeff=cfg.icoeff, max_steps=4096, tableau=ROSENBROCK[cfg.solver],
+            dt0=cfg.dt0, pcoeff=cfg.pcoeff, icoeff=cfg.icoeff, max_steps=4096, solver=cfg.solver,
             autonomous=True,
         )  # fmt: skip
         return res.num_steps, res.result
@@ -207,7 +206,7 @@ def main(argv=None) -> dict:
     args = ap.parse_args(argv)
     core = ClutchCore(model="m0", integrator="adaptive")  # the monolithic solve's ceiling
     params = core.default_params()
-    tab = ROSENBROCK[params.config.solver]
+    tab = params.config.solver.tableau
     s = int(tab.A.shape[0])
     print(f"parts at batch {args.batch} ...", flush=True)
     parts = part_costs(core, params, args.batch, args.iters, args.rounds)
@@ -232,7 +231,7 @@ def main(argv=None) -> dict:
     # duties the two valves of the direction kept by the IC1 projection pulse in every interval
     cost_split = sum(v["steps_mean"] * v["per_lane_iteration_s"] for v in vbs)  # one small + one big valve
     ceil_split = 1.0 / cost_split
-    payload = dict(machine=machine(), batch=args.batch, env_steps=args.steps, solver=params.config.solver,
+    payload = dict(machine=machine(), batch=args.batch, env_steps=args.steps, solver=params.config.solver_name,
                    rtol=float(params.config.rtol), stages=s, evals_per_step=evals, parts=parts, env=env,
                    per_step_vector_field_s=per_step_f, per_step_parts_s=per_step_parts,
                    measured_per_lane_iteration_s=per_iter, ceiling_vector_field=ceil_f, ceiling_parts=ceil_parts,
@@ -244,7 +243,7 @@ def main(argv=None) -> dict:
     table = f"""# Where the M0 env's time goes (bench/m0_env_bound.py)
 
 Machine: {payload['machine']['cpu']}, {payload['machine']['cores']} cores, load {payload['machine']['load_avg_1min']}, {payload['machine']['date']}.
-`ClutchM0-v0` core (metered M0, {parts['n_states']} states, {params.config.solver} at rtol = atol = {params.config.rtol:g}),
+`ClutchM0-v0` core (metered M0, {parts['n_states']} states, {params.config.solver_name} at rtol = atol = {params.config.rtol:g}),
 batch {args.batch}, {args.steps} env steps of uniform random duties per timed rollout (after {args.steps} untimed ones from rest),
 medians of {args.rounds} interleaved rounds.
 

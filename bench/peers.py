@@ -299,22 +299,47 @@ Y0 = {
     "m1": np.array([1e5, 0.0, 0.0]),
     "m2": np.array([1e5, 0.0, 0.0]),
 }
+Y0_FILLED = {  # (2.75): the engage-* runs
+    "m0": np.array([0.0] * 12 + [43.93e-4, 4e5, 0.0, 15.43e-3]),
+    "m1": np.array([4e5, 0.0, 15.43e-3]),
+}
 
 
-def clutching_segments():
-    """[(t_a, t_b, md)]: constant duties between switching instants, 0..1.4 s."""
-    pulses = {
-        "sl": [(0.05, 0.24)], "bl": [(0.05, 0.24)],
-        "se": [(0.40, 0.58), (1.00, 10.0)],
-        "be": [(0.40, 0.58)] + [(0.62 + 0.05 * k, 0.62 + 0.05 * k + 0.01) for k in range(7)] + [(1.00, 10.0)],
-    }  # fmt: skip
-    edges = sorted({0.0, T1} | {round(t, 12) for ivs in pulses.values() for iv in ivs for t in iv if t < T1})
+def _pulses(scenario: str) -> dict[str, list[tuple[float, float]]]:
+    """The valves' on-intervals [s] of a duty scenario of MODEL.md 6."""
+    if scenario == "clutching":
+        return {
+            "sl": [(0.05, 0.24)], "bl": [(0.05, 0.24)],
+            "se": [(0.40, 0.58), (1.00, 10.0)],
+            "be": [(0.40, 0.58)] + [(0.62 + 0.05 * k, 0.62 + 0.05 * k + 0.01) for k in range(7)] + [(1.00, 10.0)],
+        }  # fmt: skip
+    kind, size = scenario.split("-")
+    load = kind == "disengage"
+    names = {"small": ("s",), "big": ("b",), "both": ("s", "b")}[size]
+    on = (0.05, 0.25) if load else (0.05, 0.85)
+    return {v: ([on] if v[0] in names and (v[1] == "l") == load else []) for v in ("sl", "bl", "se", "be")}
+
+
+def segments(scenario: str = "clutching", t1: float = T1):
+    """[(t_a, t_b, md)]: constant duties between switching instants on [0, t1]."""
+    pulses = _pulses(scenario)
+    edges = sorted({0.0, t1} | {round(t, 12) for ivs in pulses.values() for iv in ivs for t in iv if t < t1})
     segs = []
     for a, b in zip(edges[:-1], edges[1:]):
         mid = 0.5 * (a + b)
         md = [1.0 if any(lo <= mid < hi for lo, hi in pulses[v]) else 0.0 for v in ("sl", "bl", "se", "be")]
         segs.append((a, b, md))
     return segs
+
+
+def clutching_segments():
+    """[(t_a, t_b, md)]: constant duties between switching instants, 0..1.4 s."""
+    return segments("clutching", T1)
+
+
+def initial_state(model: str, scenario: str = "clutching") -> np.ndarray:
+    """(2.73) for the clutching and disengage runs, (2.75) for the engage runs."""
+    return (Y0_FILLED if scenario.startswith("engage") else Y0)[model].copy()
 
 
 def output_grid():
@@ -354,11 +379,12 @@ class CasadiPeer:
     """The clutching scenario on CasADi's SUNDIALS integrators (one per constant-input segment)."""
 
     def __init__(self, model: str, plugin: str = "cvodes", rtol: float = 1e-6, atol: float = 1e-6,
-                 sens: tuple[str, ...] = (), max_num_steps: int = 10_000_000):  # fmt: skip
-        self.model, self.plugin, self.sens = model, plugin, tuple(sens)
+                 sens: tuple[str, ...] = (), max_num_steps: int = 10_000_000, scenario: str = "clutching",
+                 t1: float = T1, n_save: int = N_SAVE):  # fmt: skip
+        self.model, self.plugin, self.sens, self.scenario = model, plugin, tuple(sens), scenario
         self.sc = SCALE[model]
         z, p, rhs = _casadi_ode(model, self.sens)
-        grid = output_grid()
+        grid = np.linspace(0.0, t1, n_save)
         opts = dict(abstol=atol, reltol=rtol, max_num_steps=max_num_steps, linear_solver="lapacklu",
                     disable_internal_warnings=True)  # fmt: skip
         if plugin == "idas":
@@ -366,20 +392,21 @@ class CasadiPeer:
         else:
             dae = {"x": z, "p": p, "ode": rhs}
         self.segments = []
-        for a, b, md in clutching_segments():
+        for a, b, md in segments(scenario, t1):
             inside = grid[(grid > a + 1e-12) & (grid < b - 1e-12)]
             tg = list(inside) + [b]
             F = ca.integrator(f"F_{len(self.segments)}", plugin, dae, a, tg, opts)
             idx = np.searchsorted(grid, np.asarray(tg) - 1e-12)
             self.segments.append((a, b, np.asarray(md), F, idx))
         self.grid = grid
+        self.y0 = initial_state(model, scenario)
         self.nominal = np.array([NOMINAL[s] for s in self.sens])
 
     def _pvec(self, md, lam):
         return np.concatenate([md, lam])
 
     def solve(self, y0=None, lam=None) -> PeerResult:
-        y0 = Y0[self.model] if y0 is None else np.asarray(y0, float)
+        y0 = self.y0 if y0 is None else np.asarray(y0, float)
         lam = self.nominal if lam is None else np.asarray(lam, float)
         t0 = time.perf_counter()
         zk = y0 / self.sc
@@ -401,7 +428,7 @@ class CasadiPeer:
         if not self.sens:
             raise ValueError("construct with sens=SENS_PARAMS")
         lam = ca.MX.sym("lam", len(self.sens))
-        zk = ca.DM(Y0[self.model] / self.sc)
+        zk = ca.DM(self.y0 / self.sc)
         cols = [zk]
         for a, b, md, F, idx in self.segments:
             r = F(x0=zk, p=ca.vertcat(ca.DM(md), lam))

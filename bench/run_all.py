@@ -1,10 +1,10 @@
-"""Run every benchmark and write bench/results/SUMMARY.md (issue 6).
+"""Run every benchmark and write bench/results/SUMMARY.md.
 
     python bench/run_all.py [--quick | --full] [--skip NAME ...] [--summary-only]
 
 Runs, one after another in fresh processes (so that no two compete for the CPU): bench/solve.py
 (if present), work_precision.py, throughput.py, gradients.py, compile_time.py, m0_env_bound.py,
-split_scheme.py; each writes
+split_scheme.py, rosenbrock_paths.py, regression.py; each writes
 bench/results/<name>.json and .md. Then SUMMARY.md: the machine, the key numbers (medians,
 ratios) and each target of the issue marked met or not met. The default is a reduced form
 sized for the shared 2-core machine (M0 work precision on 1e-4..1e-8 with five methods, M0
@@ -40,6 +40,8 @@ BENCHES = {
     "compile_time": ["--only", "M0 (default", "old default", "M1 (Rodas5P)", "M2, diffrax Tsit5", "jacfwd", "grad"],
     "m0_env_bound": ["--batch", "1024", "--steps", "10", "--iters", "50", "--rounds", "3"],
     "split_scheme": ["--batch", "1024", "--rounds", "3"],
+    "rosenbrock_paths": ["--rounds", "5"],
+    "regression": ["--rounds", "3", "--repeats", "5"],
 }
 FULL = {name: [] for name in BENCHES}
 QUICK = {
@@ -50,6 +52,8 @@ QUICK = {
     "compile_time": ["--only", "default", "old default"],
     "m0_env_bound": ["--batch", "64", "--steps", "3", "--iters", "20", "--rounds", "2"],
     "split_scheme": ["--batch", "64", "--rounds", "2", "--rollout-batch", "8", "--rollout-steps", "5"],
+    "rosenbrock_paths": ["--rounds", "2", "--t1", "0.1"],
+    "regression": ["--rounds", "1", "--repeats", "2"],
 }
 
 
@@ -75,10 +79,11 @@ def _fmt(v, nd=3):
 
 
 def summary(runs: list[dict]) -> str:
-    wp, tp, gr, ct, sv, eb, ss = (_load(n) for n in ("work_precision", "throughput", "gradients", "compile_time", "solve",
-                                                     "m0_env_bound", "split_scheme"))
+    wp, tp, gr, ct, sv, eb, ss, rp, rg = (_load(n) for n in ("work_precision", "throughput", "gradients", "compile_time",
+                                                             "solve", "m0_env_bound", "split_scheme", "rosenbrock_paths",
+                                                             "regression"))
     mach = next((d["machine"] for d in (wp, tp, gr, ct, sv) if d), {})
-    L = ["# Benchmark summary (issue 6)", "",
+    L = ["# Benchmark summary", "",
          f"Machine: {mach.get('cpu')}, {mach.get('cores')} cores **shared with other engineers' jobs** (1-min load "
          f"averages at the start of each benchmark: " + ", ".join(
              f"{n} {d['machine'].get('load_avg_1min'):.1f}" for n, d in
@@ -227,6 +232,23 @@ def summary(runs: list[dict]) -> str:
                 L.append(f"- {r['run']}: x_pst max {r['max_x_um']:.2f} um, p_ch max {r['max_p_pa']:.0f} Pa, "
                          f"reward max {r['max_reward']:.1e}, failures {r['failures']}")
         L.append("")
+    if rp:
+        L += ["## Rodas5P in diffeqsolve against the fused loop (`rosenbrock_paths.json`)", "",
+              "| model | steps (both paths) | fused [us/step] | diffeqsolve [us/step] | ratio | max scaled difference |",
+              "|---|---|---|---|---|---|"]  # fmt: skip
+        for r in rp["rows"]:
+            L.append(f"| {r['model'].upper()} | {r['steps']} | {r['fused_us_per_step']:.1f} | {r['diffeqsolve_us_per_step']:.1f} | "
+                     f"{r['ratio']:.2f} | {r['max_scaled_difference']:.1e} |")
+        L.append("")
+    if rg:
+        L += [f"## This version against {rg['base']}, side by side (`regression.json`)", "",
+              "| row | base [s] | new [s] | new / base |", "|---|---|---|---|"]
+        for r in rg["rows"]:
+            L.append(f"| {r['row']} | {r['base_s']:.4f} | {r['new_s']:.4f} | {r['ratio']:.3f} |")
+        L.append("")
+        worst = max(rg["rows"], key=lambda r: r["ratio"])
+        targets.append((f"no row slower than {rg['base']} by more than 5 % (side by side)",
+                        f"worst: {worst['row']} {worst['ratio']:.3f}x", worst["ratio"] <= 1.05))
     # compile
     if ct:
         L += ["## Compile time (`compile_time.json`)", "", "| entry point | first call [s] | compile estimate [s] |", "|---|---|---|"]

@@ -81,7 +81,7 @@ def bench_sensitivity(model_name: str, scenario: str, names, repeat: int, t0=Non
         r["relative_to_plain"] = r["median_s"] / base
     steps = int(plain(pr, lam, cfg).num_steps)
     return {"model": model_name, "scenario": scenario, "params": list(names), "t0": float(pr.t0), "t1": float(pr.t1),
-            "solver": cfg.solver, "rtol": float(cfg.rtol), "plain_steps": steps, "rows": rows}  # fmt: skip
+            "solver": cfg.solver_name, "rtol": float(cfg.rtol), "plain_steps": steps, "rows": rows}  # fmt: skip
 
 
 # --- the peer: M2 under sigma_max(p), a NumPy/scalar port of the same equations ----------------
@@ -186,7 +186,7 @@ def bench_throughput(sizes, quick: bool) -> dict:
                          "nfev_last": int(sol.nfev)}  # fmt: skip
         print(f"  scipy {method}: rtol {chosen['rtol']:g} (error {chosen['error']:.2e}), {n_loop / run:.1f} traj/s", flush=True)
     return {"model": "m2", "scenario": scen, "t1": t1, "n_save": n_save, "swept": list(names), "perturbation": "uniform, +-10 % (p_amb +-5 %)",
-            "epcjax": {"solver": cfg.solver, "rtol": float(cfg.rtol), "error_vs_reference": e_epc, "rows": rows},
+            "epcjax": {"solver": cfg.solver_name, "rtol": float(cfg.rtol), "error_vs_reference": e_epc, "rows": rows},
             "scipy": peers, "devices": [str(d) for d in jax.devices()]}  # fmt: skip
 
 

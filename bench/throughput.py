@@ -232,15 +232,15 @@ def main(argv=None) -> dict:
         if model not in args.models:
             continue
         if model == "m0":
-            # epcjax refuses fixed steps on M0 (epcjax.solvers._prepare.FIXED_STEP_UNSAFE); lifted here
-            # only to measure why: the fixed Rosenbrock steps diverge on its valve contacts
-            from epcjax.solvers import _prepare as _hotpath
+            # epcjax refuses fixed steps on M0 (M0.fixed_steps_safe is False); lifted here only to
+            # measure why: the fixed Rosenbrock steps diverge on its valve contacts
+            from epcjax.models import M0
 
-            saved, _hotpath.FIXED_STEP_UNSAFE = _hotpath.FIXED_STEP_UNSAFE, ()
+            saved, M0.fixed_steps_safe = M0.fixed_steps_safe, True
             try:
                 e = env_like(model, args.m0_env_batch, args.m0_env_steps, subs)
             finally:
-                _hotpath.FIXED_STEP_UNSAFE = saved
+                M0.fixed_steps_safe = saved
             e["note"] = "fixed steps are refused for M0 by epcjax (ValueError); measured with the guard lifted"
         else:
             e = env_like(model, args.env_batch, args.env_steps, subs)

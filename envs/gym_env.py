@@ -25,6 +25,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from .actions import ActionCoding
 from .core import OBS_BOUND, REF_MODES, TS, ClutchCore, EnvParams
 
 DEFAULT_EPISODE_STEPS = 300  # 1.5 s of 5 ms intervals (the registered max_episode_steps)
@@ -34,14 +35,14 @@ PARAM_KEYS = ("noise", "randomize", "length_jitter", "x0_jitter", "w_track", "w_
               "pulse_fraction", "config", "smoothing", "plant")  # fmt: skip
 
 
-def build(model: str = "m1", action: str | None = None, reference: Any = "random", episode_steps: int | None = None,
-          **kw) -> tuple[ClutchCore, EnvParams]:  # fmt: skip
+def build(model: str = "m1", action: str | ActionCoding | None = None, reference: Any = "random",
+          episode_steps: int | None = None, **kw) -> tuple[ClutchCore, EnvParams]:  # fmt: skip
     """The core and its params from the wrapper keywords.
 
     Args:
         model: ``"m0"``, ``"m1"``, ``"m2"``.
         action: ``"sigma"`` (M2, default there), ``"duty"`` (M1/M0 default), ``"discrete"``,
-            ``"signed"``.
+            ``"signed"``, ``"flow"`` or an `envs.actions.ActionCoding`.
         reference: ``"random"`` (the training family), ``"step"``/``"engagement"`` (Section 5.6)
             or a `epcjax.control.sequences.Reference` with 12 segments.
         episode_steps: episode length in 5 ms intervals (default 300; 1800/3600 for the tests).
@@ -77,7 +78,7 @@ def observation_space(core: ClutchCore) -> spaces.Box:
 
 
 def action_space(core: ClutchCore) -> spaces.Space:
-    if core.action == "discrete":
+    if core.action.is_discrete:
         return spaces.Discrete(core.n_discrete)
     return spaces.Box(core.action_low.astype(np.float32), core.action_high.astype(np.float32), (core.action_dim,),
                       np.float32)  # fmt: skip
@@ -90,7 +91,7 @@ def compiled(core: ClutchCore, batched: bool):
     """Jitted (reset, step) of ``core``, cached per core (and batched or not) for the process."""
     import jax
 
-    from ._jit import jit
+    from .jit import jit
 
     key = (core, batched)
     if key not in _COMPILED:
@@ -160,7 +161,7 @@ class ClutchEnv(gym.Env):
         if self._state is None:
             raise RuntimeError("call reset() before step()")
         a = np.asarray(action)
-        if self.core.action == "discrete":
+        if self.core.action.is_discrete:
             a = np.asarray(int(a.reshape(())), dtype=np.int32)
         else:
             a = a.astype(np.float64).reshape(self.core.action_dim)

@@ -36,7 +36,7 @@ class GymnaxClutch(environment.Environment):
 
     @property
     def num_actions(self) -> int:
-        return self.core.n_discrete if self.core.action == "discrete" else self.core.action_dim
+        return self.core.n_discrete if self.core.action.is_discrete else self.core.action_dim
 
     def step(self, key, state, action, params: EnvParams | None = None):
         params = self._default if params is None else params
@@ -58,7 +58,7 @@ class GymnaxClutch(environment.Environment):
         return spaces.Box(-OBS_BOUND, OBS_BOUND, (self.core.obs_dim,), jnp.float32)
 
     def action_space(self, params: Any = None):
-        if self.core.action == "discrete":
+        if self.core.action.is_discrete:
             return spaces.Discrete(self.core.n_discrete)
         return spaces.Box(jnp.asarray(self.core.action_low, jnp.float32), jnp.asarray(self.core.action_high, jnp.float32),
                           (self.core.action_dim,), jnp.float32)  # fmt: skip

@@ -87,7 +87,7 @@ class ClutchVectorEnv(VectorEnv):
         if self._state is None:
             raise RuntimeError("call reset() before step()")
         a = np.asarray(actions)
-        if self.core.action == "discrete":
+        if self.core.action.is_discrete:
             a = a.astype(np.int32).reshape(self.num_envs)
         else:
             a = a.astype(np.float64).reshape(self.num_envs, self.core.action_dim)

@@ -21,7 +21,7 @@ from .models import M0, M1, M2, make_model  # noqa: E402
 from .params import Params, default_params  # noqa: E402
 from .scenarios import get_scenario  # noqa: E402
 from .smoothing import DEFAULT, HARD, Smoothing  # noqa: E402
-from .solvers import SolveError, SolverConfig, Trajectory, simulate, solve  # noqa: E402
+from .solvers import RESULTS, ROS34PW2, Rodas4, Rodas5P, SolveError, SolverConfig, Trajectory, simulate, solve  # noqa: E402
 from . import gym_registration as _gym_registration  # noqa: E402
 
 _gym_registration.register()  # gymnasium.make("epcjax/ClutchM2-v0") works after `import epcjax`
@@ -32,5 +32,6 @@ __all__ = [
     "M0", "M1", "M2", "make_model", "Params", "default_params", "Smoothing", "DEFAULT", "HARD",
     "DutySchedule", "MassFlowSchedule", "IdealValveFlow", "MaxMassFlow", "PchipTable", "CubicFl2",
     "SolverConfig", "SolveError", "Trajectory", "solve", "simulate", "get_scenario",
+    "Rodas5P", "Rodas4", "ROS34PW2", "RESULTS",
     "characteristic", "inputs", "params", "scenarios", "switches",
 ]  # fmt: skip

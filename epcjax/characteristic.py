@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from .validation import as_float_array as _arr
 from .validation import check_finite, check_positive, is_concrete
 
 # MODEL.md 2: the canonical knot table of Fl(x) [x in mm, Fl in N].
@@ -36,10 +37,6 @@ CANONICAL_F_N = (
 CUBIC_FL2 = (1.757567057e6, -2.321384456e8, 9.813212706e9)
 
 _GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(64)
-
-
-def _arr(x) -> Array:
-    return jnp.asarray(x, dtype=float)
 
 
 class LoadCharacteristic(eqx.Module):
@@ -119,6 +116,54 @@ class PchipTable(LoadCharacteristic):
         below = f_end[0] + s_end[0] * (x - x0)
         above = f_end[1] + s_end[1] * (x - xn)
         return self.scale * jnp.where(x < x0, below, jnp.where(x > xn, above, inner))
+
+    def precomputed(self) -> "FastPchip":
+        """The same characteristic with its Hermite coefficients computed once (`FastPchip`)."""
+        return FastPchip.of(self)
+
+
+class FastPchip(LoadCharacteristic):
+    """`PchipTable` with its per-interval Hermite coefficients computed once (`PchipTable.precomputed`).
+
+    The same piecewise cubic (interpax's own knot slopes: identical values, differentiable in the
+    knot values) with a branchless cell lookup instead of a binary search: for loops that evaluate
+    the load many times per parameter value (the fused solver loop).
+
+    ``coef[j] = (c0, c1, c2, c3)``: Fl = c0 + c1 s + c2 s^2 + c3 s^3 with s = (x - x_j) / (x_{j+1} - x_j).
+    """
+
+    x_knots: Float[Array, " n"]
+    coef: Float[Array, "n1 4"]
+    f_end: Float[Array, " 2"]
+    s_end: Float[Array, " 2"]
+    scale: Float[Array, ""]
+    is_fl2: bool = eqx.field(static=True, default=False)
+
+    @classmethod
+    def of(cls, table: PchipTable) -> "FastPchip":
+        x, F = table.x_knots, table.F_knots
+        d = interpax.approx_df(x, F, "monotonic", 0)  # the knot slopes interpax itself uses
+        dx = x[1:] - x[:-1]
+        f0, f1, d0, d1 = F[:-1], F[1:], d[:-1] * dx, d[1:] * dx
+        coef = jnp.stack([f0, d0, 3.0 * (f1 - f0) - 2.0 * d0 - d1, 2.0 * (f0 - f1) + d0 + d1], axis=-1)
+        return cls(x, coef, jnp.stack([F[0], F[-1]]), jnp.stack([d[0], d[-1]]), table.scale, table.is_fl2)
+
+    @property
+    def merged(self) -> bool:
+        return self.is_fl2
+
+    def force(self, x):
+        x = jnp.asarray(x, dtype=float)
+        xk = self.x_knots
+        n = xk.shape[0]
+        j = jnp.clip(jnp.sum(x[..., None] >= xk[1:-1], axis=-1), 0, n - 2)  # cell, no search loop
+        x0 = xk[j]
+        s = (jnp.clip(x, xk[0], xk[-1]) - x0) / (xk[j + 1] - x0)
+        c = self.coef[j]
+        inner = c[..., 0] + s * (c[..., 1] + s * (c[..., 2] + s * c[..., 3]))
+        below = self.f_end[0] + self.s_end[0] * (x - xk[0])
+        above = self.f_end[1] + self.s_end[1] * (x - xk[-1])
+        return self.scale * jnp.where(x < xk[0], below, jnp.where(x > xk[-1], above, inner))
 
 
 class CubicFl2(LoadCharacteristic):

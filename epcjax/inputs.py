@@ -18,7 +18,9 @@ input is a `DutySchedule.constant` (or `MassFlowSchedule.constant`) held by a ze
 
 from __future__ import annotations
 
+import abc
 from collections.abc import Mapping, Sequence
+from typing import ClassVar
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -26,23 +28,48 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .validation import is_concrete
+from .validation import as_float_array as _arr
 
 VALVE_INDEX = {"sl": 0, "bl": 1, "se": 2, "be": 3}
 PAD_TIME = 1e9  # padded switching instants lie far beyond any horizon [s]
 
 
-def _arr(x) -> Array:
-    return jnp.asarray(x, dtype=float)
-
-
 class Input(eqx.Module):
-    """Base class: ``__call__(t, y, model) -> u`` and ``jump_times()``."""
+    """What drives a plant: ``__call__(t, y, model) -> u`` (the duties or sigma_v the model's
+    `vector_field` takes), its switching instants ``jump_times()`` (solver steps land on them and
+    never straddle one) and, for the solvers' fast loop, its value held over one step.
 
+    Class attribute ``is_constant``: the input does not depend on t (a held input, `MaxMassFlow`).
+    """
+
+    is_constant: ClassVar[bool] = False
+
+    @abc.abstractmethod
     def __call__(self, t, y, model):
-        raise NotImplementedError
+        """The input u at time ``t`` [s] and plant state ``y``."""
 
     def jump_times(self) -> Array | None:
+        """Switching instants [s] (sorted), or ``None``."""
         return None
+
+    def held(self, t) -> "Input | None":
+        """The input on a solver step that starts at ``t`` (steps never straddle a switching
+        instant) as an input without a time lookup, or ``None`` if it has no such form."""
+        return None
+
+
+class Held(Input):
+    """A constant input: ``value`` is what ``__call__`` returns (a piecewise-constant schedule on
+    one solver step, `PiecewiseConstant.held`)."""
+
+    value: Array
+    is_constant: ClassVar[bool] = True
+
+    def __call__(self, t, y, model):
+        return self.value
+
+    def held(self, t) -> "Held":
+        return self
 
 
 class PiecewiseConstant(Input):
@@ -75,8 +102,16 @@ class PiecewiseConstant(Input):
         idx = jnp.searchsorted(self.t_switch, t, side="right")
         return self.values[idx]
 
+    def value_on_step(self, t):
+        """The value on ``[t, next switch)`` without a search loop (right-continuous, as
+        `value_at`; for the start of a solver step)."""
+        return self.values[jnp.sum(self.t_switch <= t)]
+
     def __call__(self, t, y, model):
         return self.value_at(t)
+
+    def held(self, t) -> Held:
+        return Held(self.value_on_step(t))
 
     def jump_times(self):
         return self.t_switch
@@ -160,6 +195,9 @@ class MassFlowSchedule(PiecewiseConstant):
     def __call__(self, t, y, model):
         return self.value_at(t)[0]
 
+    def held(self, t) -> Held:
+        return Held(self.value_on_step(t)[0])
+
     @classmethod
     def constant(cls, sigma_v) -> "MassFlowSchedule":
         return cls(jnp.zeros((0,)), jnp.reshape(jnp.asarray(sigma_v, dtype=float), (1, 1)))
@@ -169,22 +207,31 @@ class IdealValveFlow(Input):
     """sigma_v = sigma_in - sigma_out of the ideal valves (3.17) under a duty schedule, on the
     model's own chamber pressure ``y[0]`` (M1's valve model driving M2)."""
 
-    duty: DutySchedule
+    duty: Input  # a DutySchedule (or its `Held` value on one step)
 
     def __call__(self, t, y, model):
         from .physics.ideal_valves import ideal_valve_flows
 
-        sigma_in, sigma_out = ideal_valve_flows(self.duty.value_at(t), y[0], model.params, model.smoothing)
+        sigma_in, sigma_out = ideal_valve_flows(self.duty(t, y, model), y[0], model.params, model.smoothing)
         return sigma_in - sigma_out
+
+    @property
+    def is_constant(self) -> bool:
+        return self.duty.is_constant
 
     def jump_times(self):
         return self.duty.jump_times()
+
+    def held(self, t) -> "IdealValveFlow | None":
+        duty = self.duty.held(t)
+        return None if duty is None else IdealValveFlow(duty)
 
 
 class MaxMassFlow(Input):
     """sigma_max(p_ch) (``direction=+1``, all load valves open) or sigma_min(p_ch) (``-1``)."""
 
     direction: int = eqx.field(static=True, default=1)
+    is_constant: ClassVar[bool] = True
 
     def __check_init__(self):
         if self.direction not in (1, -1):
@@ -195,6 +242,9 @@ class MaxMassFlow(Input):
 
         lo, hi = mass_flow_limits(y[0], model.params, model.smoothing)
         return hi if self.direction == 1 else lo
+
+    def held(self, t) -> "MaxMassFlow":
+        return self
 
 
 def adapt_to_model(inputs: Input, model) -> Input:

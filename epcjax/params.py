@@ -27,10 +27,7 @@ from jaxtyping import Array, Float
 
 from .validation import check_nonnegative, check_positive, check_range
 from .characteristic import CubicFl2, LoadCharacteristic, PchipTable
-
-
-def _arr(x) -> Array:
-    return jnp.asarray(x, dtype=float)
+from .validation import as_float_array as _arr
 
 
 def _f(default: float):
@@ -100,15 +97,27 @@ class Valve(eqx.Module):
     x_lim1: Scalar = _f(0.0)
 
     def __check_init__(self):
-        n = "Valve"
+        self.check()
+
+    def check(self, size: str = "") -> None:
+        """Validate the concrete fields. ``size`` = ``"s"`` or ``"b"``: the valve's place in
+        `Params` (small: sl, se; big: bl, be); the messages then name the MODEL.md symbol
+        (``m_s``, ``R_b``; the shared ones ``alpha``, ``R_mag``, ``c_v``, ``k_v``, ``k_cv``,
+        ``x_lim1`` without suffix) and the valve, as `replace` addresses them."""
+        label = {"s": "small valve (sl, se)", "b": "big valve (bl, be)"}.get(size)
+        n = "Valve" if label is None else f"Valve [{label}]"
+
+        def sym(f):
+            return f if label is None or f in _SHARED_VALVE else f"{f}_{size}"
+
         for f, u in (("d", "m"), ("d_arm", "m"), ("s", "N/m"), ("m", "kg"), ("N", "turns"),
                      ("R", "Ohm"), ("R_mag", "A/(V s)"), ("c_v", "N/m")):  # fmt: skip
-            check_positive(n, f, getattr(self, f), u)
-        check_nonnegative(n, "x0", self.x0, "m")
-        check_nonnegative(n, "k_v", self.k_v, "N s/m")
-        check_nonnegative(n, "k_cv", self.k_cv, "N s/m")
-        check_range(n, "alpha", self.alpha, 0.0, 1.0, lo_open=True)
-        check_positive(n, "x_lim2 - x_lim1", self.x_lim2 - self.x_lim1, "m")
+            check_positive(n, sym(f), getattr(self, f), u)
+        check_nonnegative(n, sym("x0"), self.x0, "m")
+        check_nonnegative(n, sym("k_v"), self.k_v, "N s/m")
+        check_nonnegative(n, sym("k_cv"), self.k_cv, "N s/m")
+        check_range(n, sym("alpha"), self.alpha, 0.0, 1.0, lo_open=True)
+        check_positive(n, f"{sym('x_lim2')} - {sym('x_lim1')}", self.x_lim2 - self.x_lim1, "m")
 
     @property
     def A_arm(self):
@@ -342,8 +351,9 @@ def _validate_concrete(params: Params, values: Mapping[str, Any]) -> None:
 
     if not is_concrete(list(values.values())):
         return
-    for module in (params.constants, params.power_stage, params.small, params.big, params.chamber,
-                   params.piston, params.disturbances):  # fmt: skip
+    for module in (params.constants, params.power_stage, params.chamber, params.piston, params.disturbances):
         module.__check_init__()
+    params.small.check("s")  # the messages name the symbol: m_s, not Valve.m
+    params.big.check("b")
     if hasattr(params.load, "__check_init__"):
         params.load.__check_init__()

@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 
 
-def _plt():
+def pyplot():
+    """matplotlib's pyplot on the non-interactive Agg backend (figures are written to files)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -26,7 +27,7 @@ def save(fig, path: str | Path, dpi: int = 120, suptitle: str = "") -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=dpi)
-    _plt().close(fig)
+    pyplot().close(fig)
     return path
 
 
@@ -37,7 +38,7 @@ VALVE_COLOR = {"sl": "tab:red", "bl": "tab:green", "se": "tab:blue", "be": "tab:
 
 def comparison_figure(cols_by_model: Mapping[str, Mapping[str, np.ndarray]], path: str | Path, title: str = "") -> Path:
     """p_ch and x_pst of several models on one scenario (like Fig. 3.4)."""
-    plt = _plt()
+    plt = pyplot()
     fig, (ax_p, ax_x) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
     for name, c in cols_by_model.items():
         style = MODEL_STYLE.get(name, {})
@@ -56,7 +57,7 @@ def comparison_figure(cols_by_model: Mapping[str, Mapping[str, np.ndarray]], pat
 
 def valve_figure(cols: Mapping[str, np.ndarray], path: str | Path, title: str = "") -> Path:
     """u_term, i, v, x of the four valves (like Figs. 2.7, 2.9)."""
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(4, 1, figsize=(8, 9), sharex=True)
     rows = (("u_term", "u_term [V]", 1.0), ("i", "i [A]", 1.0), ("v", "v [m/s]", 1.0), ("x", "x [mm]", 1e3))
     for ax, (q, label, k) in zip(axes, rows):
@@ -75,7 +76,7 @@ def valve_figure(cols: Mapping[str, np.ndarray], path: str | Path, title: str = 
 
 def chamber_figure(cols: Mapping[str, np.ndarray], path: str | Path, title: str = "") -> Path:
     """m_ch, p_ch, T_ch, v_pst, x_pst (like Figs. 2.8, 2.10); rows for the columns present."""
-    plt = _plt()
+    plt = pyplot()
     rows = [("m_ch", "m_ch [g]", 1e3), ("p_ch", "p_ch [bar]", 1e-5), ("T_ch", "T_ch [K]", 1.0),
             ("v_pst", "v_pst [m/s]", 1.0), ("x_pst", "x_pst [mm]", 1e3)]  # fmt: skip
     rows = [r for r in rows if r[0] in cols]

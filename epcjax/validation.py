@@ -7,7 +7,15 @@ are passed through unchecked (they were checked when the concrete pytree was bui
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array
+
+
+def as_float_array(x) -> Array:
+    """``x`` as a JAX array of the default float dtype (float64 under epcjax): the converter of
+    the parameter, input and characteristic fields."""
+    return jnp.asarray(x, dtype=float)
 
 
 def is_concrete(value) -> bool:

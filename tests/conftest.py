@@ -3,11 +3,16 @@
 from __future__ import annotations
 
 import functools
+import os
 
-import pytest
-from hypothesis import settings
+# The CLI's persistent compilation cache stays off in the tests (in-process `epcjax.cli.main`
+# calls would otherwise switch it on for the rest of the session); tests/cli checks it.
+os.environ.setdefault("EPCJAX_COMPILE_CACHE", "0")
 
-import epcjax
+import pytest  # noqa: E402
+from hypothesis import settings  # noqa: E402
+
+import epcjax  # noqa: E402
 
 # JAX dispatches eagerly op by op in property tests: no per-example deadline (the machines are shared).
 settings.register_profile("epcjax", deadline=None, max_examples=60)

@@ -67,10 +67,29 @@ def test_cubic_fl2_model_md_values():
 
 
 def test_potential_is_antiderivative():
-    for load in (CubicFl2(), PchipTable.default()):
-        x = jnp.asarray(0.0123)
-        dP, F = jax.jit(lambda v: (jax.grad(load.potential)(v), load.force(v)))(x)
-        assert float(dP) == pytest.approx(float(F), rel=1e-3 if isinstance(load, PchipTable) else 1e-12)
+    """The potential against independent antiderivatives: scipy's exact one of the same PCHIP
+    (``PchipInterpolator.antiderivative``) and the cubic's closed form.
+
+    The PCHIP potential is a 64-node Gauss-Legendre rule over a C1 piecewise cubic with kinks at
+    the knots: measured 1.7e-5 relative against the exact integral on 0.5..22 mm, bound 5e-5.
+    Its x-derivative (the rule differentiated, not the integrand) is off the force by up to
+    1.7e-3 relative on that grid, bound 3e-3 (the energy function's dV/dt inherits this).
+    Caught: the potential off by a factor 2 (the rule's 0.5 x Jacobian dropped).
+    """
+    table = PchipTable.default()
+    xs = jnp.linspace(0.5e-3, 22e-3, 120)
+    pot = np.asarray(jax.jit(jax.vmap(table.potential))(xs))
+    exact = PchipInterpolator(X, F).antiderivative()(np.asarray(xs))  # zero at X[0] = 0
+    np.testing.assert_allclose(pot, exact, rtol=5e-5)
+    dP, Fx = (np.asarray(v) for v in jax.jit(jax.vmap(lambda v: (jax.grad(table.potential)(v), table.force(v))))(xs))
+    np.testing.assert_allclose(dP, Fx, rtol=3e-3)
+    c = CubicFl2()
+    c1, c2, c3 = 1.757567057e6, -2.321384456e8, 9.813212706e9  # MODEL.md 2
+    x = np.asarray(xs)
+    np.testing.assert_allclose(np.asarray(jax.vmap(c.potential)(xs)), c1 * x**2 / 2 + c2 * x**3 / 3 + c3 * x**4 / 4,
+                               rtol=1e-12)  # fmt: skip
+    dPc, Fc = jax.jit(lambda v: (jax.grad(c.potential)(v), c.force(v)))(jnp.asarray(0.0123))
+    assert float(dPc) == pytest.approx(float(Fc), rel=1e-12)
 
 
 def test_user_table_differentiable_in_knots_against_fd():
@@ -98,8 +117,45 @@ def test_user_table_validation(kw, msg):
         PchipTable(**kw)
 
 
-def test_m0_with_user_table_and_m1_with_pchip_run():
-    # any characteristic works with any model: the helper spring is merged or not as declared
+def test_m0_vector_field_uses_a_user_table():
+    """M0 with a user table: the piston row differs from the default's by exactly
+    -(Fl_user(x) - Fl_default(x)) / m_pst (2.65), with both tables evaluated by scipy (an
+    independent PCHIP). Caught: a model that keeps the default table (the difference is 0)."""
+    from epcjax import params as P
+
+    x_user = np.array([0.0, 4e-3, 9e-3, 14e-3, 24e-3])
+    f_user = np.array([600.0, 3000.0, 5200.0, 6000.0, 11000.0])
+    default = epcjax.make_model("m0")
+    user = epcjax.make_model("m0", params=P.Params(load=PchipTable(x_user, f_user)))
+    m_pst = float(default.params.piston.m_pst)
+    vf = jax.jit(lambda m, y: m.vector_field(0.0, y, jnp.zeros(4)))
+    for x in (1.3e-3, 6.0e-3, 11.7e-3, 20e-3):
+        y = jnp.asarray([0.0] * 12 + [2e-3, 3e5, 0.02, x])
+        d = float(vf(user, y)[14] - vf(default, y)[14])
+        expect = -(PchipInterpolator(x_user, f_user)(x) - PchipInterpolator(X, F)(x)) / m_pst
+        assert d == pytest.approx(expect, rel=1e-9, abs=1e-9), x
+
+
+def test_m0_solved_with_a_user_table_of_the_default_knots_is_the_default_run(run):
+    """M0 solved (`disengage-both`, the session's grid) with a user-built `PchipTable` holding the
+    MODEL.md knots reproduces the default model's trajectory: the user path feeds the same
+    characteristic into the solve (and the table's knots are leaves: no recompilation). A
+    consistency check of the user path (the vector-field test above is the one that tells a
+    user table from the default)."""
+    from epcjax import params as P
+    from tests.conftest import N_SAVE
+
+    user = PchipTable(np.array(CANONICAL_X_MM, float) * 1e-3, np.array(CANONICAL_F_N, float))
+    model = epcjax.make_model("m0", params=P.Params(load=user))
+    tr = epcjax.simulate(model, "disengage-both", n_save=N_SAVE)
+    ref = run("m0", "disengage-both")
+    scale = np.asarray(model.state_scale)
+    np.testing.assert_allclose(np.asarray(tr.y) / scale, np.asarray(ref.y) / scale, rtol=0, atol=1e-9)
+
+
+def test_m1_with_the_pchip_table_rests_at_zero():
+    """M1 with the (unmerged) PCHIP table: the helper spring is merged as declared, so the
+    exhausted chamber is at rest at x = 0 (Fl(0) = c_hsp x_hsp0)."""
     p1 = epcjax.default_params("m1").replace(Fl_scale=1.0)
     m1 = epcjax.make_model("m1", params=epcjax.Params(load=PchipTable.default()))
     y = jnp.asarray([1e5, 0.0, 0.0])

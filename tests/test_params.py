@@ -1,13 +1,14 @@
 """Parameters: defaults, validation, addressing by MODEL.md symbol, differentiability, vmap."""
 
 import math
+import re
 import warnings
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 import epcjax
@@ -42,6 +43,11 @@ def test_defaults_match_model_md():
 
 @settings(max_examples=40, deadline=None)
 @given(st.sampled_from(ALL_POSITIVE), st.floats(max_value=0.0, allow_nan=False, allow_infinity=False))
+@example("m_s", -1.0)
+@example("m_b", 0.0)
+@example("R_s", -1.0)
+@example("N_b", 0.0)
+@example("s_s", -1.0)
 def test_nonpositive_physical_parameter_raises_naming_it(name, bad):
     p = epcjax.default_params()
     with warnings.catch_warnings():
@@ -49,8 +55,16 @@ def test_nonpositive_physical_parameter_raises_naming_it(name, bad):
         with pytest.raises(ValueError) as err:
             P.replace(p, **{name: bad})
     msg = str(err.value)
-    field = name.split("_")[0] if name.endswith(("_s", "_b")) else name
-    assert field in msg and "> 0" in msg
+    # the whole symbol, delimited (``m_s`` must not pass on a message naming ``m_pst`` or ``m_b``,
+    # nor ``R_s`` on one naming the gas constant ``R``), and for a per-size valve symbol the valve.
+    # Caught: the valve checks run without their size (messages ``Valve.m must be > 0``: every
+    # ``*_s``/``*_b`` name fails) and the sizes swapped (``m_s`` reported as ``m_b``).
+    assert re.search(rf"(?<![A-Za-z0-9_]){re.escape(name)}(?![A-Za-z0-9_])", msg), msg
+    assert "> 0" in msg
+    if name in ("m_s", "s_s", "R_s", "N_s"):
+        assert "small valve" in msg, msg
+    if name in ("m_b", "R_b", "N_b"):
+        assert "big valve" in msg, msg
 
 
 @pytest.mark.parametrize("ctor,field", [(P.Piston, "m_pst"), (P.Chamber, "V_d"), (P.Disturbances, "T_amb"),

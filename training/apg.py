@@ -18,7 +18,8 @@ Against exploding gradients (the plant is stiff on M1: friction slope ~5e5 1/s):
 * **global-norm clipping** of the gradient (``clip``, optax.clip_by_global_norm);
 * **a smooth plant**: M2 (non-stiff, fixed-step RK4) or M1 with proportional valves
   (``pwm=False``) and 4 fixed Rodas5P steps per interval, whose step is a smooth function of
-  the state and the action; the on/off PWM of M0 and its 1 us rounding have no useful gradient.
+  the state and the action (`training.configs.env_config`); the on/off PWM of M0 and its 1 us
+  rounding have no useful gradient.
 * NaN/inf gradients (a failed solve) skip the update (counted in the log).
 
 Policies trained on M2 (action ``"sigma"``) and M1 (action ``"flow"``) share one observation
@@ -28,7 +29,6 @@ M0's ``"flow"`` env (the dynamic decomposition with the measured valve character
 
 from __future__ import annotations
 
-import csv
 import functools
 import json
 import time
@@ -40,25 +40,14 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from .common import check_int, check_real, jsonable, write_csv
+from .configs import env_config  # re-exported: the default env keywords, `training.apg.env_config`
 from .policy import MLPPolicy, partition_weights, save
 
 
-def env_config(model: str) -> dict:
-    """The env keywords of the gradient path for ``model`` ("m2" or "m1")."""
-    if model == "m2":
-        return dict(action="sigma", integrator="rk4")
-    if model == "m1":
-        from .ppo import train_config
-
-        kw = train_config("m1")
-        kw.pop("length_jitter", None)
-        return kw
-    raise ValueError(f"the gradient path trains on 'm2' or 'm1' (smooth plants), got {model!r}")
-
-
 # The band of Section 5.6 (+/-5 % of X100; the cost starts at 4 % to keep a margin) and the time
-# after a jump of the reference before the band is required (T1..T6 <= 0.10..0.40 s; SMC3 settles
-# in 0.07-0.23 s on M0).
+# after a jump of the reference before the band is required (T1..T6 <= 0.10..0.40 s; SMC3's
+# T_k on M0: docs/rl.md, "Benchmark on M0").
 BAND = 0.04
 BAND_SETTLE = 0.3
 # a change of the reference by more than this (fraction of X100) within band_settle is a jump (the
@@ -90,10 +79,14 @@ def train_apg(model: str = "m2", out_dir=None, iterations: int = 200, batch: int
     """Train by BPTT; returns ``{"policy", "log", "wall_s", "compile_s", ...}`` and, with
     ``out_dir``, writes ``log.csv``, ``checkpoint/``, ``best/`` and ``train.json``.
 
+    ``env_kwargs``: the env keywords of `envs.gym_env.build` (default `env_config(model)`);
+    ``episode_steps`` must be a multiple of ``horizon`` (ValueError, as for every argument out
+    of range, before anything compiles).
+
     ``residual``: a Table 5.1 SMC tuning (e.g. ``"SMC3"``): train a `training.residual`
     correction on top of that SMC (starting from an exact zero correction) instead of a policy
-    from scratch, on its action, on its reference or as a reference gain (``residual_mode``
-    "action", "reference", "gain");
+    from scratch, on its action, on its reference, as a reference gain or a gain with a gate on
+    the SMC's action (``residual_mode`` "action", "reference", "gain", "gain-gate");
     ``residual_scale`` bounds the correction (action units / X100) and ``w_residual`` adds
     w_residual * mlp(obs)^2 per step to the cost (a correction only where it pays);
     ``residual_causal`` hides the future reference from the correction, ``residual_preview_keep``
@@ -107,28 +100,28 @@ def train_apg(model: str = "m2", out_dir=None, iterations: int = 200, batch: int
     Section 5.6's T_k and the step times require the piston to enter and keep, which the
     |e| reward alone trades for anticipating the next jump. ``fast_compile``
     compiles the update and the evaluation with XLA's backend optimisation off
-    (`envs._jit.FAST_COMPILE_OPTIONS`: a shorter compile, slower updates; for short runs)."""
+    (`envs.jit.FAST_COMPILE_OPTIONS`: a shorter compile, slower updates; for short runs)."""
     from tqdm.auto import tqdm
 
     from envs.gym_env import build
 
     from .evaluate import ObsPolicy, eval_return
 
-    _check_int("iterations", iterations, 0)
-    _check_int("batch", batch, 1)
-    _check_int("horizon", horizon, 1)
-    _check_int("episode_steps", episode_steps, 1)
-    _check_int("eval_every", eval_every, 1)
-    _check_int("eval_episodes", eval_episodes, 1)
-    _check_real("lr", lr, positive=True)
-    _check_real("clip", clip, positive=True)
-    _check_real("w_du", w_du, positive=False)
-    _check_real("w_residual", w_residual, positive=False)
-    _check_real("w_act_smooth", w_act_smooth, positive=False)
-    _check_real("act_eps", act_eps, positive=True)
-    _check_real("w_band", w_band, positive=False)
-    _check_real("band", band, positive=True)
-    _check_real("band_settle", band_settle, positive=True)
+    check_int("iterations", iterations, 0)
+    check_int("batch", batch, 1)
+    check_int("horizon", horizon, 1)
+    check_int("episode_steps", episode_steps, 1)
+    check_int("eval_every", eval_every, 1)
+    check_int("eval_episodes", eval_episodes, 1)
+    check_real("lr", lr, positive=True)
+    check_real("clip", clip, positive=True)
+    check_real("w_du", w_du, positive=False)
+    check_real("w_residual", w_residual, positive=False)
+    check_real("w_act_smooth", w_act_smooth, positive=False)
+    check_real("act_eps", act_eps, positive=True)
+    check_real("w_band", w_band, positive=False)
+    check_real("band", band, positive=True)
+    check_real("band_settle", band_settle, positive=True)
     if episode_steps % horizon:
         raise ValueError(f"episode_steps ({episode_steps}) must be a multiple of horizon ({horizon})")
     kw = env_config(model) if env_kwargs is None else dict(env_kwargs)
@@ -177,7 +170,7 @@ def train_apg(model: str = "m2", out_dir=None, iterations: int = 200, batch: int
         (st_f, a_f), costs = jax.lax.scan(body, (states, a_prev), jax.random.split(key, horizon))
         return jnp.mean(costs), (st_f, a_f, jnp.sum(costs, axis=0))
 
-    from envs._jit import jit
+    from envs.jit import jit
 
     @functools.partial(jit, fast_compile=fast_compile)
     def update(tp, opt_state, states, a_prev, key):
@@ -205,7 +198,7 @@ def train_apg(model: str = "m2", out_dir=None, iterations: int = 200, batch: int
     out = Path(out_dir) if out_dir is not None else None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
-    meta = {"algo": "apg", "model": model, "env_id": f"epcjax/Clutch{model.upper()}-v0", "env_kwargs": {k: (v if isinstance(v, (int, float, str, bool)) else repr(v)) for k, v in kw.items()},
+    meta = {"algo": "apg", "model": model, "env_id": f"epcjax/Clutch{model.upper()}-v0", "env_kwargs": jsonable(kw),
             "iterations": iterations, "batch": batch, "horizon": horizon, "episode_steps": episode_steps, "lr": lr,
             "clip": clip, "w_du": w_du, "w_act_smooth": w_act_smooth, "act_eps": act_eps, "w_band": w_band,
             "band": band, "band_settle": band_settle, "hidden": list(hidden),
@@ -254,7 +247,7 @@ def train_apg(model: str = "m2", out_dir=None, iterations: int = 200, batch: int
             bar.update(1)
             bar.set_postfix(loss=f"{loss:.3f}", g=f"{float(gnorm):.2g}")
             if out is not None and (it % eval_every == 0 or it == iterations):
-                _write_csv(out / "log.csv", log)
+                write_csv(out / "log.csv", log)
                 save(mlp_of(eqx.combine(train_p, static_p)), out / "checkpoint", dict(meta, iteration=it))
     wall = time.perf_counter() - start
     policy = eqx.combine(train_p, static_p)
@@ -267,23 +260,3 @@ def train_apg(model: str = "m2", out_dir=None, iterations: int = 200, batch: int
                                                    default=str))  # fmt: skip
     return result
 
-
-def _check_int(name: str, value, lo: int) -> None:
-    """Raise ValueError unless ``value`` is an integer (not a bool) >= ``lo``."""
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or value < lo:
-        raise ValueError(f"{name} must be an integer >= {lo}, got {value!r}")
-
-
-def _check_real(name: str, value, positive: bool) -> None:
-    """Raise ValueError unless ``value`` is a finite real number > 0 (``positive``) or >= 0."""
-    ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
-    ok = ok and bool(np.isfinite(value)) and (value > 0 if positive else value >= 0)
-    if not ok:
-        raise ValueError(f"{name} must be a finite number {'> 0' if positive else '>= 0'}, got {value!r}")
-
-
-def _write_csv(path: Path, rows: list[dict]) -> None:
-    with open(path, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)

@@ -1,4 +1,4 @@
-"""The SMC baseline as an env policy: SMC (5.16)-(5.19) of the controller issue through the
+"""The SMC baseline as an env policy: the SMC (5.16)-(5.19) of `epcjax.control.smc` through the
 env's ``"flow"`` (M1/M0: dynamic decomposition, Section 5.4.2) or ``"sigma"`` (M2) action.
 
 The SMC reads the plant's own [x, v, a] and p_ch (full-state feedback, as Table 5.1's SIL
@@ -52,7 +52,7 @@ def smc_policy(core: ClutchCore, params: EnvParams, smc=None, name: str = "SMC3"
     from epcjax.control.benchmark import smc_params
     from epcjax.control.smc import SlidingMode
 
-    if core.action not in ("flow", "sigma"):
+    if core.action.name not in ("flow", "sigma"):
         raise ValueError(f"the SMC baseline needs action='flow' (M1/M0) or 'sigma' (M2), got {core.action!r}")
     ctrl = SlidingMode(**smc_params(name)) if smc is None else smc
     return SMCPolicy(core, ctrl, params.smoothing)

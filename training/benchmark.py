@@ -24,17 +24,20 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from .common import json_default
 from .evaluate import ObsPolicy, evaluate_tests, summarize
 
 HELD_OUT_SEED = 90_000
 
 
 def m0_env(n_sub: int = 5):
+    """``(core, params)`` of the benchmark's M0 env: the ``"flow"`` action, ``n_sub`` output
+    points per 5 ms interval and the monolithic adaptive Rodas5P solve (pinned rather than M0's
+    registered default, the split scheme, so that the recorded results in bench/results/rl
+    reproduce; the two agree within the solver tolerance: docs/performance.md, "The split scheme
+    in the env")."""
     from envs.gym_env import build
 
-    # the monolithic adaptive solve, on which bench/results/rl's policy benchmark was recorded (the
-    # registered M0 default is the split scheme since 2026-12-18: the same physics within the
-    # solver tolerance, docs/performance.md "The split scheme in the env"); pinned so those numbers reproduce
     return build("m0", action="flow", n_sub=n_sub, integrator="adaptive")
 
 
@@ -119,6 +122,7 @@ def run_benchmark(checkpoints: dict, out_dir=None, n_plants: int = 4, randomize:
 
 
 def _clean(m: dict) -> dict:
+    """An `evaluate` member as JSON: non-finite floats as None, without its timing."""
     out = {}
     for k, v in m.items():
         if isinstance(v, float) and not math.isfinite(v):
@@ -164,9 +168,11 @@ def table_markdown(results: dict) -> str:
 
 
 def write(results: dict, logs: dict, out_dir) -> list[Path]:
+    """Write ``policies.json`` (``results``), ``policies.md`` (`table_markdown`) and the `plots`
+    of the nominal ``logs`` to ``out_dir`` (created); returns the paths written."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "policies.json").write_text(json.dumps(results, indent=2, default=_json))
+    (out / "policies.json").write_text(json.dumps(results, indent=2, default=json_default))
     (out / "policies.md").write_text(table_markdown(results))
     written = [out / "policies.json", out / "policies.md"]
     written += plots(logs, out)
@@ -174,6 +180,9 @@ def write(results: dict, logs: dict, out_dir) -> list[Path]:
 
 
 def plots(logs: dict, out: Path) -> list[Path]:
+    """One PNG per test, ``out/policies-{test}.png``: x_ref and every policy's x_pst [% of
+    X100], the tracking error [%] and the cumulative actuations over t [s], member 0 of each
+    ``logs[name][test]`` (`training.evaluate.rollout` logs); returns the paths written."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -214,9 +223,3 @@ def plots(logs: dict, out: Path) -> list[Path]:
     return written
 
 
-def _json(o):
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)

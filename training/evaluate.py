@@ -40,7 +40,7 @@ _SCANS: dict = {}
 def _make_scan(core: ClutchCore, policy, chunk: int, batch: bool):
     """Jitted ``run(policy, carry, params)`` (cached per core, chunk, batch: the policy is an
     argument, so new weights reuse the compilation)."""
-    from envs._jit import jit
+    from envs.jit import jit
 
     key = (core, chunk, batch)
     if key in _SCANS:
@@ -200,8 +200,8 @@ def eval_return(core: ClutchCore, params: EnvParams, policy, keys, n_steps: int 
     """Undiscounted return of ``policy(key, obs, state)`` (an `equinox.Module`: its weights are
     an argument of the cached compilation) on one episode per key (vmapped ``lax.scan`` over
     ``n_steps``, default ``params.max_steps``; no auto-reset); ``fast_compile``: see
-    `envs._jit.jit`."""
-    from envs._jit import jit
+    `envs.jit.jit`."""
+    from envs.jit import jit
 
     n = int(np.asarray(params.max_steps)) if n_steps is None else int(n_steps)
     ck = (core, n, bool(fast_compile))

@@ -1,4 +1,4 @@
-"""Learning curves as PNG."""
+"""Learning curves as PNG (through `epcjax.plots.save`, matplotlib's Agg backend)."""
 
 from __future__ import annotations
 
@@ -6,12 +6,24 @@ from pathlib import Path
 
 import numpy as np
 
-from epcjax.plots import _plt, save
+from epcjax.plots import save
+
+
+def _pyplot():
+    """``matplotlib.pyplot`` on the non-interactive Agg backend (files only, no display)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
 
 
 def learning_curve(log: list[dict], path, title: str = "") -> Path:
-    """Evaluation return (mean +/- std) over env steps."""
-    plt = _plt()
+    """Write the evaluation return (mean +/- std) over env steps of a training ``log`` (the rows
+    of `training.ppo.train_ppo`/`training.apg.train_apg`; rows without an evaluation skipped) to
+    ``path`` (PNG); returns the path."""
+    plt = _pyplot()
     rows = [r for r in log if np.isfinite(r.get("eval_return_mean", np.nan))]
     x = np.array([r["env_steps"] for r in rows], float)
     m = np.array([r["eval_return_mean"] for r in rows])
@@ -27,11 +39,12 @@ def learning_curve(log: list[dict], path, title: str = "") -> Path:
 
 
 def compare_curves(runs: dict, path, smc_return: float | None = None, title: str = "") -> Path:
-    """Evaluation return over training wall time [s] for several runs ``{label: log.csv path}``,
-    with SMC3's return as a horizontal line."""
+    """Write the evaluation return over training wall time [s] of several runs ``{label: log.csv
+    path}`` (missing files skipped), with ``smc_return`` as a horizontal line, to ``path`` (PNG);
+    returns the path."""
     import csv
 
-    plt = _plt()
+    plt = _pyplot()
     fig, ax = plt.subplots(figsize=(8, 4.5))
     for label, csv_path in runs.items():
         try:
@@ -44,8 +57,8 @@ def compare_curves(runs: dict, path, smc_return: float | None = None, title: str
         ax.plot(x, m, "o-", ms=3, lw=1.2, label=label)
     if smc_return is not None:
         ax.axhline(smc_return, color="k", ls="--", lw=1, label="SMC3 (held-out episodes)")
-    ax.set_xlabel("training wall time [s] (incl. compilation; 2 shared CPU cores)")
-    ax.set_ylabel("evaluation return (8 episodes)")
+    ax.set_xlabel("training wall time [s] (incl. compilation)")
+    ax.set_ylabel("evaluation return")
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)

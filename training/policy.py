@@ -19,6 +19,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from .common import json_default
+
 ACTIVATIONS = {"tanh": jnp.tanh, "relu": jax.nn.relu, "swish": jax.nn.swish, "elu": jax.nn.elu}
 
 
@@ -132,7 +134,7 @@ def save(policy: MLPPolicy, path, meta: dict[str, Any]) -> Path:
     m = dict(meta)
     m["policy"] = {"n_layers": len(policy.weights), "activation": policy.activation, "squash": policy.squash,
                    "low": list(policy.low), "high": list(policy.high)}  # fmt: skip
-    (d / "policy.json").write_text(json.dumps(m, indent=2, default=_json_default))
+    (d / "policy.json").write_text(json.dumps(m, indent=2, default=json_default))
     return d
 
 
@@ -151,10 +153,3 @@ def load(path) -> tuple[MLPPolicy, dict]:
                     meta["policy"]["squash"], tuple(meta["policy"]["low"]), tuple(meta["policy"]["high"]))  # fmt: skip
     return pol, meta
 
-
-def _json_default(o):
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)

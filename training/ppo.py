@@ -9,11 +9,12 @@ deterministic evaluation and save a checkpoint after every chunk.
 Evaluation after each chunk: the deterministic policy (the Gaussian's mean, clipped) on
 ``eval_episodes`` held-out episodes of the training family (fixed seeds), mean return
 (``eval_episodes=0``: none, NaN in the log, ``best/`` is the last chunk).
+
+The default env keywords per model are `training.configs.train_config` (re-exported here).
 """
 
 from __future__ import annotations
 
-import csv
 import json
 import time
 from pathlib import Path
@@ -22,35 +23,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .common import check_int, jsonable, write_csv
+from .configs import train_config  # re-exported: the default env keywords, `training.ppo.train_config`
+
 PPO_DEFAULTS = dict(
     num_envs=32, num_steps=128, num_epochs=4, num_minibatches=8, learning_rate=3e-4, gamma=0.99, gae_lambda=0.95,
     clip_eps=0.2, ent_coef=0.0, vf_coef=0.5, max_grad_norm=0.5, normalize_observations=True, normalize_rewards=True,
 )  # fmt: skip
-# M1 training env: "flow" action (the agent is the position controller, the dynamic decomposition
-# allocates, as for SMC3), proportional ideal valves and 4 fixed Rodas5P steps per interval
-# (docs/rl.md: 2.8 um max deviation from the adaptive solve over 0.5 s).
-TRAIN_ENV_M1 = dict(action="flow", pwm=False, length_jitter=100, x0_jitter=1e-3)
-
-
-def train_config(model: str = "m1") -> dict:
-    """The env keywords `train_ppo` uses by default for ``model``."""
-    from epcjax.solvers import SOLVERS, SolverConfig
-
-    if model == "m2":
-        return dict(action="sigma", integrator="rk4", length_jitter=100, x0_jitter=1e-3)
-    kw = dict(TRAIN_ENV_M1)
-    if model == "m0":
-        kw["pwm"] = True
-        return kw
-    if "rodas5p" in SOLVERS:
-        try:
-            kw["config"] = SolverConfig(solver="rodas5p", fixed_steps=4)
-        except TypeError:  # a solve.py without fixed steps: the adaptive default
-            pass
-    return kw
 
 
 def _deterministic_act(algo, ts):
+    """``act(obs, rng) -> action`` of rejax's evaluation: the actor's Gaussian mean clipped to
+    the action box (the argmax for a discrete action), on normalised observations."""
     discrete = algo.discrete
 
     def act(obs, rng):
@@ -79,17 +63,15 @@ def train_ppo(env_id: str = "epcjax/ClutchM1-v0", out_dir=None, total_timesteps:
     iterations) must be integers >= 1 (ValueError otherwise); ``chunk_steps`` is rounded down to
     a whole number (at least one) of iterations of ``num_envs * num_steps`` steps, and the run
     to a whole number of chunks (``meta["total_timesteps"]``). ``fast_compile`` compiles the
-    chunk with XLA's backend optimisation off (`envs._jit.FAST_COMPILE_OPTIONS`; for short runs)."""
-    from .apg import _check_int
-
+    chunk with XLA's backend optimisation off (`envs.jit.FAST_COMPILE_OPTIONS`; for short runs)."""
     cfg = dict(PPO_DEFAULTS)
     cfg.update(ppo_kw)
-    _check_int("total_timesteps", total_timesteps, 1)
-    _check_int("num_envs", cfg["num_envs"], 1)
-    _check_int("num_steps", cfg["num_steps"], 1)
+    check_int("total_timesteps", total_timesteps, 1)
+    check_int("num_envs", cfg["num_envs"], 1)
+    check_int("num_steps", cfg["num_steps"], 1)
     if chunk_steps is not None:
-        _check_int("chunk_steps", chunk_steps, 1)
-    _check_int("eval_episodes", eval_episodes, 0)
+        check_int("chunk_steps", chunk_steps, 1)
+    check_int("eval_episodes", eval_episodes, 0)
 
     from rejax import PPO
     from rejax.evaluate import evaluate
@@ -121,7 +103,7 @@ def train_ppo(env_id: str = "epcjax/ClutchM1-v0", out_dir=None, total_timesteps:
         return returns
 
     algo = algo.replace(eval_callback=eval_cb)
-    from envs._jit import jit
+    from envs.jit import jit
 
     train = jit(lambda ts: algo.train(train_state=ts), fast_compile=fast_compile)
     # strong (not weak) dtypes, float64 running statistics: train() returns the same types, so
@@ -131,7 +113,7 @@ def train_ppo(env_id: str = "epcjax/ClutchM1-v0", out_dir=None, total_timesteps:
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
     log = []
-    meta = {"algo": "ppo", "library": "rejax", "env_id": env_id, "env_kwargs": _jsonable(env_kwargs), "seed": seed,
+    meta = {"algo": "ppo", "library": "rejax", "env_id": env_id, "env_kwargs": jsonable(env_kwargs), "seed": seed,
             "ppo": cfg, "hidden": list(hidden), "activation": activation, "total_timesteps": n_chunks * chunk_steps}  # fmt: skip
     best = -np.inf
     start = time.perf_counter()
@@ -150,7 +132,7 @@ def train_ppo(env_id: str = "epcjax/ClutchM1-v0", out_dir=None, total_timesteps:
             bar.update(chunk_steps)
             bar.set_postfix(ret=f"{row['eval_return_mean']:.2f}")
             if out is not None:
-                _write_csv(out / "log.csv", log)
+                write_csv(out / "log.csv", log)
                 pol = from_rejax_ppo(algo, ts)
                 save(pol, out / "checkpoint", dict(meta, log=log))
                 if row["eval_return_mean"] > best or (c == n_chunks - 1 and best == -np.inf):
@@ -169,6 +151,8 @@ def train_ppo(env_id: str = "epcjax/ClutchM1-v0", out_dir=None, total_timesteps:
 
 
 def _strong(tree):
+    """``tree`` with strong dtypes (no weak types), so that a jitted chunk's output types equal
+    its input types."""
     return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=jnp.result_type(x)), tree)
 
 
@@ -181,14 +165,3 @@ def _float64_rms(ts):
         if hasattr(ts, name):
             ts = ts.replace(**{name: jax.tree_util.tree_map(f64, getattr(ts, name))})
     return ts
-
-
-def _jsonable(kw: dict) -> dict:
-    return {k: (v if isinstance(v, (int, float, str, bool, type(None))) else repr(v)) for k, v in kw.items()}
-
-
-def _write_csv(path: Path, rows: list[dict]) -> None:
-    with open(path, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)

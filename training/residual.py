@@ -9,7 +9,7 @@ full-state feedback, as the SMC3 baseline itself); the correction is an
 `training.policy.MLPPolicy` with a tanh output, scaled by ``scale``, that reads the observation
 and acts in one of the `ResidualPolicy` modes. It is trained by BPTT (`training.apg.train_apg`
 with ``residual="SMC3"``) on the smooth M2 or M1 plant and evaluated on M0 like the others
-(measured: docs/rl.md, "Residual policies").
+(results: docs/rl.md, "Residual policies").
 
 A checkpoint stores the MLP (`training.policy.save`) with ``meta["residual"]`` (the SMC tuning),
 ``residual_scale``, ``residual_mode``, ``residual_causal`` and ``residual_preview_keep``;
@@ -40,9 +40,8 @@ class ResidualPolicy(eqx.Module):
     * ``"gain-gate"``: ``"gain"`` with ``mlp(obs)[0]``, and the SMC's action multiplied by a
       gate ``1 + mlp(obs)[1]`` in [0, 2] (the env clips the product to [-1, 1]): the correction
       can switch the SMC off (no valve actuation, R7) where holding the valves closed tracks
-      well enough. (On M0 SMC3 spends 1,260 of its 1,277 step-test actuations chattering
-      between fill and exhaust while the reference is constant and the piston within 0.5 mm of
-      it; measured in docs/rl.md.)
+      well enough (on M0 most of SMC3's actuations chatter between fill and exhaust while the
+      reference is constant: docs/rl.md, "Where SMC3's actuations are").
 
     Attributes:
         base: the baseline `training.baselines.SMCPolicy`.
@@ -111,7 +110,9 @@ def make(core, params, mlp: MLPPolicy, base: str = "SMC3", scale: float = 0.5, m
 
 
 def wrap(core, params, mlp: MLPPolicy, meta: dict) -> ResidualPolicy:
-    """The policy of a residual checkpoint (``meta`` from `training.policy.load`) on ``core``."""
+    """The policy of a residual checkpoint (``meta`` from `training.policy.load`) on ``core``;
+    a ``meta`` without ``residual_mode``, ``residual_causal`` or ``residual_preview_keep`` gets
+    "action", False and None (the correction sees the whole preview)."""
     return make(core, params, mlp, base=meta["residual"], scale=float(meta["residual_scale"]),
                 mode=meta.get("residual_mode", "action"), causal=bool(meta.get("residual_causal", False)),
                 preview_keep=meta.get("residual_preview_keep"))

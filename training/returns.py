@@ -1,10 +1,10 @@
-"""Returns on the M1 training env: SMC (the controller issue's SMC3 tuning through the same
-``"flow"`` action) against the learned policies, and the training wall time at which each
-training log first reached SMC's return.
+"""Returns on the M1 training env: SMC (Table 5.1's SMC3 tuning through the same ``"flow"``
+action) against the learned policies, and the training wall time at which each training log
+first reached SMC's return.
 
 ``python -m training.returns [--episodes 32] [--out bench/results/rl]`` writes
 ``returns.json``, ``returns.md`` and ``docs/img/rl-learning-curves.png``. The episodes: the PPO training env of M1
-(`training.ppo.train_config`, 300 intervals = 1.5 s, the random reference family), PRNG keys
+(`training.configs.train_config`, fixed 300 intervals = 1.5 s, the random reference family), PRNG keys
 ``split(PRNGKey(20000), episodes)`` (held out: training uses seeds < 100, its evaluation
 10000 + seed). The training logs' evaluations used 8 other episodes of the same family, so the
 "time to reach" compares a log's 8-episode mean with SMC's mean over these episodes.
@@ -35,9 +35,9 @@ def main(argv=None) -> int:
     from envs.gym_env import build
 
     from .baselines import smc_policy
+    from .configs import train_config
     from .evaluate import ObsPolicy, eval_return
     from .policy import load
-    from .ppo import train_config
 
     kw = train_config("m1")
     kw.pop("length_jitter", None)

@@ -11,32 +11,37 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import time
 from pathlib import Path
 
 import numpy as np
 
-# (label, model, env keywords, batch sizes, scan length)
+# (label, model, env keywords or "train" (`training.configs.train_config`), batch sizes, scan length)
 SETTINGS = [
-    ("M2 sigma, RK4 (training; the registered default since 2026-12-17)", "m2", dict(action="sigma", integrator="rk4"), (1, 16, 256, 4096), 100),
+    ("M2 sigma, RK4 (training; the registered default)", "m2", dict(action="sigma", integrator="rk4"), (1, 16, 256, 4096), 100),
     ("M2 sigma, Tsit5 adaptive", "m2", dict(action="sigma", integrator="adaptive"), (1, 256, 4096), 50),
     ("M1 flow, proportional, Rodas5P 4 fixed steps (PPO training)", "m1", "train", (1, 16, 256, 4096), 50),
     ("M1 duty PWM, Rodas5P adaptive (registered default)", "m1", dict(action="duty"), (1, 256, 1024), 20),
-    ("M0 duty PWM, split scheme (registered default since 2026-12-18)", "m0", dict(action="duty"), (1, 64, 256), 10),
+    ("M0 duty PWM, split scheme (registered default)", "m0", dict(action="duty"), (1, 64, 256), 10),
     ("M0 duty PWM, Rodas5P adaptive (monolithic)", "m0", dict(action="duty", integrator="adaptive"), (1, 64, 256), 10),
 ]
 
 
 def _kw(model, kw):
+    """The env keywords of a `SETTINGS` row (a new dict)."""
     if kw == "train":
-        from training.ppo import train_config
+        from .configs import train_config
 
         return train_config(model)
     return dict(kw)
 
 
 def single_env_rate(model: str, kw: dict, n: int = 200, repeats: int = 3) -> dict:
+    """Steps per second of one `ClutchEnv` (gymnasium API) over ``n`` random-action steps: the
+    median (``steps_per_s``) and ``all`` of ``repeats`` runs, and ``compile_s``, the first
+    step's time [s]."""
     from envs.gym_env import ClutchEnv
 
     env = ClutchEnv(model=model, **kw)
@@ -58,17 +63,21 @@ def single_env_rate(model: str, kw: dict, n: int = 200, repeats: int = 3) -> dic
 
 
 def vector_rate(model: str, kw: dict, batch: int, length: int, repeats: int = 3) -> dict:
+    """Env steps per second of ``jit(vmap(lax.scan(core.step)))`` on ``batch`` envs, ``length``
+    random-action steps per call: the median (``steps_per_s``) and ``all`` of ``repeats`` calls
+    after a first call whose time (compilation included) is ``first_call_s`` [s]; ``finite``:
+    the last call's returns are all finite."""
     import jax
     import jax.numpy as jnp
 
-    from envs._jit import jit
+    from envs.jit import jit
     from envs.gym_env import build
 
     core, params = build(model, **kw)
     low, high = jnp.asarray(core.action_low), jnp.asarray(core.action_high)
 
     def act(k):
-        if core.action == "discrete":
+        if core.action.is_discrete:
             return jax.random.randint(k, (), 0, core.n_discrete)
         return jax.random.uniform(k, low.shape, minval=low, maxval=high)
 
@@ -111,10 +120,11 @@ def fixed_step_accuracy(n_steps: int = 100, n_envs: int = 4) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from envs._jit import jit
+    from envs.jit import jit
     from envs.gym_env import build
     from epcjax.solvers import SolverConfig
-    from training.ppo import train_config
+
+    from .configs import train_config
 
     kw = train_config("m1")
     kw.pop("length_jitter", None)
@@ -155,7 +165,7 @@ def main(argv=None) -> int:
 
     results = {"machine": {"platform": platform.platform(), "processor": platform.processor(),
                            "jax": jax.__version__, "backend": jax.default_backend(),
-                           "note": "2 shared CPU cores, loaded by other jobs: medians of 3"}, "settings": []}  # fmt: skip
+                           "cpu_count": os.cpu_count(), "note": "medians of 3 timed runs"}, "settings": []}  # fmt: skip
     print("fixed-step accuracy", flush=True)
     results["m1_fixed_step_accuracy"] = fixed_step_accuracy()
     print(results["m1_fixed_step_accuracy"], flush=True)
@@ -178,11 +188,13 @@ def main(argv=None) -> int:
 
 
 def _write(results: dict, out: Path) -> None:
+    """Write ``throughput.json`` and ``throughput.md`` of ``results`` to ``out`` (created)."""
     out.mkdir(parents=True, exist_ok=True)
     (out / "throughput.json").write_text(json.dumps(results, indent=2))
     lines = ["# Env steps per second (5 ms control intervals)", "",
              f"Machine: {results['machine']['platform']}, JAX {results['machine']['jax']} "
-             f"({results['machine']['backend']}); {results['machine']['note']}.", "",
+             f"({results['machine']['backend']}, {results['machine']['cpu_count']} CPU cores); "
+             f"{results['machine']['note']}.", "",
              "`python -m training.throughput`: single = `ClutchEnv.step` through the gymnasium API (numpy, one "
              "jitted call per step); batch B = `jit(vmap(lax.scan(core.step)))` with auto-reset.", "",
              "| setting | single env | " + " | ".join(["batch B: steps/s"]) + " | compile (single / largest batch) [s] |",

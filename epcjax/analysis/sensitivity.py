@@ -2,11 +2,10 @@
 
 Three independent ways to the same S(t) on the output grid of a solve:
 
-* **forward** - ``jax.jacfwd`` through the diffrax solve (`diffrax.ForwardMode`): one tangent per
-  parameter, the natural choice for a few parameters and many outputs.
-* **reverse** - ``jax.jacrev`` through the solve with the default checkpointed adjoint
-  (`diffrax.RecursiveCheckpointAdjoint`): one cotangent per output; for a scalar objective
-  `gradient` gives ``jax.value_and_grad`` at the cost of about one backward pass.
+* **forward** - ``jax.jacfwd`` through the solve (forward mode): one tangent per parameter, the
+  natural choice for a few parameters and many outputs.
+* **reverse** - ``jax.jacrev`` through the solve with the checkpointed adjoint: one cotangent per
+  output; for a scalar objective `gradient` gives ``jax.value_and_grad`` (one backward pass).
 * **equation** - the sensitivity equation (4.38), dS/dt = A(t) S + B(t), S(t0) = 0, integrated
   with the state as one augmented ODE by the same `epcjax.solve`; A = df/dx and B = df/dlambda
   (4.37) come from autodiff of the closed-loop vector field f(t, x, u(t, x), lambda) (the input
@@ -41,8 +40,7 @@ from .. import params as P
 from ..validation import is_concrete
 from ..inputs import Input, adapt_to_model
 from ..models.base import PlantModel
-from ..solvers import SolverConfig, Trajectory, solve
-from ..solvers import FilterJit  # equinox.filter_jit semantics plus the solve's CPU compiler options
+from ..solvers import FilterJit, SolverConfig, Trajectory, result_from_code, solve  # FilterJit: the solves' CPU options
 
 # Fig. 4.2 / (4.39): the parameters and disturbances of the thesis' sensitivity analysis.
 FIG42_PARAMS: tuple[str, ...] = ("A_pst", "T_amb", "V_d", "k_pst", "m_pst", "p_amb")
@@ -345,10 +343,10 @@ def sensitivity(problem: Problem, method: str = "forward", config: SolverConfig 
     elif method == "equation":
         n, p = problem.model.n_states, len(problem.names)
         aug = _equation(problem, lam, with_adjoint(config, "recursive"))
-        traj = Trajectory(t=aug.t, y=aug.y[:, :n], y_final=aug.y_final[:n], result_code=aug.result_code,
+        traj = Trajectory(t=aug.t, y=aug.y[:, :n], y_final=aug.y_final[:n], result=aug.result,
                           t_reached=aug.t_reached, num_steps=aug.num_steps, num_accepted=aug.num_accepted,
                           num_rejected=aug.num_rejected, model_name=problem.model.name,
-                          state_names=problem.model.state_names)  # fmt: skip
+                          state_names=problem.model.state_names, path=aug.path)  # fmt: skip
         S = aug.y[:, n:].reshape(-1, n, p)
     else:
         return finite_difference(problem, config, lam=lam, check=check, **fd_kwargs)
@@ -385,10 +383,10 @@ def finite_difference(problem: Problem, config: SolverConfig | None = None, *, l
         raise ValueError(f"primal must be 'plain' or 'forward', got {primal!r}")
     ys = batch.y
     S = jnp.moveaxis((ys[:p] - ys[p : 2 * p]) / (2.0 * h[:, None, None]), 0, -1)  # (n_t, n, p)
-    traj = Trajectory(t=batch.t[-1], y=ys[-1], y_final=batch.y_final[-1], result_code=jnp.max(batch.result_code),
+    traj = Trajectory(t=batch.t[-1], y=ys[-1], y_final=batch.y_final[-1], result=result_from_code(jnp.max(batch.result_code)),
                       t_reached=jnp.min(batch.t_reached), num_steps=jnp.max(batch.num_steps),
                       num_accepted=batch.num_accepted[-1], num_rejected=batch.num_rejected[-1],
-                      model_name=problem.model.name, state_names=problem.model.state_names)  # fmt: skip
+                      model_name=problem.model.name, state_names=problem.model.state_names, path=batch.path)  # fmt: skip
     res = _result(problem, traj, jax.block_until_ready(S), lam, "fd", time.perf_counter() - start)
     return _check(problem, res) if check else res
 
@@ -481,9 +479,9 @@ def kendall_tau(order_a: Sequence[str], order_b: Sequence[str]) -> float:
 
 def figure_4_2(results: dict[str, SensitivityResult], path: str | Path, title: str = "") -> Path:
     """Bar plot like Fig. 4.2: normed sensitivity [%] of each state per parameter, one panel per run."""
-    from ..plots import _plt, save
+    from ..plots import pyplot, save
 
-    plt = _plt()
+    plt = pyplot()
     n = len(results)
     fig, axes = plt.subplots(1, n, figsize=(6.5 * n, 4.2), squeeze=False)
     colors = ("tab:blue", "tab:green", "tab:red", "tab:orange", "tab:purple")

@@ -405,9 +405,9 @@ _COLORS = {STABLE: "k", MARGINAL: "tab:orange", UNSTABLE: "tab:red"}
 def figure_4_1(emap: EquilibriumMap, path: str | Path, title: str = "") -> Path:
     """3-D scatter like Fig. 4.1: equilibria over (x_pst, p_ch) with V_d on the third axis, plus
     a (V_d, x_pst) class map."""
-    from ..plots import _plt, save
+    from ..plots import pyplot, save
 
-    plt = _plt()
+    plt = pyplot()
     fig = plt.figure(figsize=(13, 5.2))
     ax = fig.add_subplot(1, 2, 1, projection="3d")
     X = np.broadcast_to(emap.x[None, :], emap.p.shape)
@@ -439,9 +439,9 @@ def pitchfork_figure(model: M2, study: dict, path: str | Path, V_d_curves: Seque
     """Left: equilibrium stroke vs gas mass for several V_d (solid stable, dashed unstable).
     Middle: number of equilibria over (gas mass, V_d) with the fold lines and the cusp.
     Right (if ``sims``): closed-valve M2 runs started on both sides of an unstable equilibrium."""
-    from ..plots import _plt, save
+    from ..plots import pyplot, save
 
-    plt = _plt()
+    plt = pyplot()
     ncol = 3 if sims else 2
     fig, axes = plt.subplots(1, ncol, figsize=(5.6 * ncol, 4.6))
     ax = axes[0]

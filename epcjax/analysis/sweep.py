@@ -334,7 +334,7 @@ def sweep(
 
     reason = _reasons(codes, y)
     meta = {"model": model.name, "scenario": scenario, "t0": t0v, "t1": t1v, "n_save": n_save,
-            "solver": config.solver, "rtol": float(config.rtol), "atol": float(config.atol),
+            "solver": config.solver_name, "rtol": float(config.rtol), "atol": float(config.atol),
             "devices": [str(d) for d in devices], "chunk": chunk, "n_chunks": n_chunks,
             "chunks_loaded": loaded, "chunks_computed": computed, "solve_wall_s": solve_s,
             "output_devices": out_devices,

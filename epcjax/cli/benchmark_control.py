@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from ._common import UsageError, check_output_dir, staged_output
+
 
 def register(sub) -> None:
     p = sub.add_parser(
@@ -39,15 +41,28 @@ def run(args: argparse.Namespace) -> int:
     from ..control.massflow import load_lut, measure_lut, save_lut
     from ..control.plots import valve_characteristics_figure
 
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     if args.controllers == "all":
         names = list(B.CONTROLLERS)
     else:
         names = [c.strip() for c in args.controllers.split(",") if c.strip()]
         bad = [c for c in names if c not in B.CONTROLLERS + B.EXTRA]
-        if bad:
-            raise SystemExit(f"unknown controller(s) {bad}; choose from {', '.join(B.CONTROLLERS + B.EXTRA)}")
+        if bad or not names:
+            raise UsageError(f"argument --controllers: unknown controller(s) {bad}; choose from "
+                             f"{', '.join(B.CONTROLLERS + B.EXTRA)}")  # fmt: skip
+    out = check_output_dir(args.out)
+    with staged_output(out) as stage:
+        written = _run(args, names, stage, out)
+    print("wrote " + ", ".join(str(out / p.relative_to(stage)) for p in written[:6])
+          + (f" and {len(written) - 6} more" if len(written) > 6 else ""))  # fmt: skip
+    return 0
+
+
+def _run(args, names, out: Path, previous: Path) -> list[Path]:
+    """Run ``names`` writing into ``out``; ``previous`` holds the results that --merge keeps."""
+    from ..control import benchmark as B
+    from ..control.massflow import load_lut, measure_lut, save_lut
+    from ..control.plots import valve_characteristics_figure
+
     written = []
     if args.measure_lut:
         lut, raw = measure_lut(progress=not args.no_progress)
@@ -68,10 +83,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"{c:5s} chi {e['chi']:.3f}  spec {ok}/18  actuations {e['actuations']}  air {1e3 * e['air_kg']:.2f} g"
               f"  ({walls})", flush=True)  # fmt: skip
     if args.merge:
-        prev_r, prev_e = B.load_previous(out, skip=names)
+        prev_r, prev_e = B.load_previous(previous, skip=names)
         results = {**prev_r, **results}
         evals = {**prev_e, **evals}
     written += B.write_results(out, results, evals, {"quick": args.quick, "controllers": list(evals)})
     print(B.table_markdown(evals))
-    print("wrote " + ", ".join(str(p) for p in written[:6]) + (f" and {len(written) - 6} more" if len(written) > 6 else ""))
-    return 0
+    return written

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from ._common import check_output_dir, int_at_least, positive_float, staged_output, user_input
 from .sensitivity import add_solver_args, config_from
 from .simulate import THESIS_DEVIATION
 
@@ -25,11 +26,11 @@ def register(sub) -> None:
         "minimising eps_p^2 + eps_x^2 (3.3); writes OUT/simplify.{json,png}.",
     )
     p.add_argument("--task", choices=("m0", "simplify", "all"), default="all", help="what to fit (default all)")
-    p.add_argument("--t1", type=float, default=0.2, help="horizon of the M0 identification sequence [s] (default 0.2)")
-    p.add_argument("--n-save", type=int, default=401, help="samples of the M0 data set (default 401)")
+    p.add_argument("--t1", type=positive_float, default=0.2, help="horizon of the M0 identification sequence [s] (default 0.2)")
+    p.add_argument("--n-save", type=int_at_least(2), default=401, help="samples of the M0 data set (default 401)")
     p.add_argument("--no-noise", action="store_true", help="noise-free synthetic data")
     p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
-    p.add_argument("--max-iter", type=int, default=30, help="optimiser iterations per fit (default 30)")
+    p.add_argument("--max-iter", type=int_at_least(1), default=30, help="optimiser iterations per fit (default 30)")
     add_solver_args(p)
     p.add_argument("--out", default="epcjax-out/identify", help="output directory (default epcjax-out/identify)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -37,9 +38,9 @@ def register(sub) -> None:
 
 
 def _outputs_figure(t, data, y0, yfit, names, path):
-    from ..plots import _plt
+    from ..plots import pyplot
 
-    plt = _plt()
+    plt = pyplot()
     rows = [("currents [A]", [n for n in names if n.startswith("i_")], 1.0), ("p_ch [bar]", ["p_ch"], 1e-5),
             ("x_pst [mm]", ["x_pst"], 1e3)]  # fmt: skip
     fig, axes = plt.subplots(len(rows), 1, figsize=(8, 7.5), sharex=True)
@@ -90,7 +91,7 @@ def _task_m0(args, out: Path) -> list[Path]:
     before_clean = idf.l2_indices(data.t, data.y_clean, y0, data.names)
     noise_floor = idf.l2_indices(data.t, data.y_clean, data.y, data.names)
     summary = {"task": "m0", "t1": args.t1, "n_save": args.n_save, "noise": not args.no_noise, "seed": args.seed,
-               "solver": config.solver, "rtol": float(config.rtol), "sigma": dict(zip(data.names, data.sigma.tolist())),
+               "solver": args.solver, "rtol": float(config.rtol), "sigma": dict(zip(data.names, data.sigma.tolist())),
                "screen": {"free": screen["free"], "fixed": screen["fixed"],
                           "rel_std_at_start": dict(zip(problem.names, screen["rel_std"].tolist())),
                           "column_norm": dict(zip(problem.names, screen["column_norm"].tolist()))},
@@ -103,7 +104,7 @@ def _task_m0(args, out: Path) -> list[Path]:
     written.append(_outputs_figure(data.t, data.y, y0, yfit, list(data.names), out / "identify_m0.png"))
     md = ["# M0 identification from synthetic measurements", "",
           f"Data: outputs (2.69), {args.n_save} samples on [0, {args.t1}] s, noise {'off' if args.no_noise else 'Table 2.7'} "
-          f"(seed {args.seed}); {config.solver} rtol {float(config.rtol):g}. Held fixed by the identifiability screen: "
+          f"(seed {args.seed}); {args.solver} rtol {float(config.rtol):g}. Held fixed by the identifiability screen: "
           f"{', '.join(screen['fixed']) or '-'}.", "",
           "| parameter | true | start | fitted | error | GN std |", "|---|---|---|---|---|---|"]  # fmt: skip
     for row in res.table():
@@ -183,12 +184,14 @@ def _task_simplify(args, out: Path) -> list[Path]:
 
 
 def run(args: argparse.Namespace) -> int:
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    written = []
-    if args.task in ("m0", "all"):
-        written += _task_m0(args, out)
-    if args.task in ("simplify", "all"):
-        written += _task_simplify(args, out)
-    print("wrote " + ", ".join(str(p) for p in written))
+    out = check_output_dir(args.out)
+    with user_input():
+        config_from(args)
+    with staged_output(out) as stage:
+        written = []
+        if args.task in ("m0", "all"):
+            written += _task_m0(args, stage)
+        if args.task in ("simplify", "all"):
+            written += _task_simplify(args, stage)
+    print("wrote " + ", ".join(str(out / p.relative_to(stage)) for p in written))
     return 0

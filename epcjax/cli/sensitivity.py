@@ -10,13 +10,16 @@ import argparse
 import time
 from pathlib import Path
 
+from ._common import (check_output_dir, int_at_least, nonnegative_float, positive_float, solver_name, staged_output,
+                      tolerance, user_input)  # fmt: skip
+
 METHODS = ("forward", "reverse", "equation", "fd")
 
 
 def add_solver_args(p: argparse.ArgumentParser, rtol: float = 1e-6, solver: str = "rodas5p") -> None:
-    p.add_argument("--solver", default=solver, help=f"solver: rodas5p/rodas4 (Rosenbrock), ros34pw2 (W-method: cheaper derivatives, docs/performance.md), kvaerno3/4/5, tsit5, dopri5, ... (default {solver}, the plant default)")
-    p.add_argument("--rtol", type=float, default=rtol, help=f"relative tolerance (default {rtol:g})")
-    p.add_argument("--atol", type=float, default=None,
+    p.add_argument("--solver", type=solver_name, default=solver, help=f"solver: rodas5p/rodas4 (Rosenbrock), ros34pw2 (W-method: cheaper derivatives, docs/performance.md), kvaerno3/4/5, tsit5, dopri5, ... (default {solver}, the plant default)")
+    p.add_argument("--rtol", type=tolerance, default=rtol, help=f"relative tolerance (default {rtol:g})")
+    p.add_argument("--atol", type=positive_float, default=None,
                    help="absolute tolerance in units of each state's scale (default: = rtol)")  # fmt: skip
 
 
@@ -53,9 +56,9 @@ def register(sub) -> None:
     p.add_argument("--method", choices=METHODS, default="forward",
                    help="forward (jacfwd), reverse (jacrev, checkpointed adjoint), equation (augmented ODE (4.38)) "
                    "or fd (central differences; give a tight --rtol) (default forward)")  # fmt: skip
-    p.add_argument("--t0", type=float, default=None, help="start of the part of the scenario to use [s]")
-    p.add_argument("--t1", type=float, default=None, help="end time [s] (default: the scenario's horizon)")
-    p.add_argument("--n-save", type=int, default=201, help="output grid points (default 201)")
+    p.add_argument("--t0", type=nonnegative_float, default=None, help="start of the part of the scenario to use [s]")
+    p.add_argument("--t1", type=positive_float, default=None, help="end time [s] (default: the scenario's horizon)")
+    p.add_argument("--n-save", type=int_at_least(2), default=201, help="output grid points (default 201)")
     p.add_argument("--fig42", action="store_true", help="reproduce Fig. 4.2 (M2, both directions)")
     add_solver_args(p)
     p.add_argument("--out", default="epcjax-out/sensitivity", help="output directory (default epcjax-out/sensitivity)")
@@ -64,11 +67,11 @@ def register(sub) -> None:
 
 
 def _s_figure(res, path, title):
-    from ..plots import _plt
+    from ..plots import pyplot
 
     import numpy as np
 
-    plt = _plt()
+    plt = pyplot()
     n = len(res.state_names)
     fig, axes = plt.subplots(n, 1, figsize=(8, 1.9 * n + 1), sharex=True, squeeze=False)
     span = np.ptp(res.y, axis=0)
@@ -89,21 +92,39 @@ def _s_figure(res, path, title):
 def run(args: argparse.Namespace) -> int:
     from .. import make_model
     from ..analysis import sensitivity as sens
+
+    out = check_output_dir(args.out)
+    with user_input():
+        config = config_from(args)
+    with user_input("--params"):
+        names = parse_names(args.params, sens.FIG42_PARAMS)
+    if args.fig42:
+        with user_input():
+            model = make_model("m2")
+            problems = {sc: sens.make_problem(model, sc, names, n_save=args.n_save)
+                        for sc in ("m2-disengage-max", "m2-engage-max")}  # fmt: skip
+        with staged_output(out) as stage:
+            _fig42(args, stage, config, names, problems)
+        print(f"wrote {out / 'fig4_2.json'}, {out / 'fig4_2.md'}, {out / 'fig4_2.png'} and per-run sensitivity.npz/normed.json")
+        return 0
+    with user_input():
+        model = make_model(args.model)
+        problem = sens.make_problem(model, args.scenario, names, t0=args.t0, t1=args.t1, n_save=args.n_save)
+    with staged_output(out) as stage:
+        written = _run(args, stage, config, names, problem)
+    print("wrote " + ", ".join(str(out / p.relative_to(stage)) for p in written))
+    return 0
+
+
+def _run(args, out: Path, config, names, problem) -> list[Path]:
+    from ..analysis import sensitivity as sens
     from ..io import write_json
 
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    config = config_from(args)
-    if args.fig42:
-        return _fig42(args, out, config)
-    names = parse_names(args.params, sens.FIG42_PARAMS)
     if args.method == "fd" and float(config.rtol) > 1e-9:
         print(f"warning: central differences at rtol {float(config.rtol):g} carry the solver error / h "
               "(1e-5..1e-2 relative at 1e-6); use --rtol 1e-12 for a reference")  # fmt: skip
-    model = make_model(args.model)
-    problem = sens.make_problem(model, args.scenario, names, t0=args.t0, t1=args.t1, n_save=args.n_save)
     print(f"{args.model.upper()} {args.scenario}: S(t) for {', '.join(names)} by {args.method} "
-          f"({config.solver}, rtol {float(config.rtol):g}); the first call compiles")  # fmt: skip
+          f"({args.solver}, rtol {float(config.rtol):g}); the first call compiles")  # fmt: skip
     start = time.perf_counter()
     res = sens.sensitivity(problem, args.method, config)
     wall = time.perf_counter() - start
@@ -111,7 +132,7 @@ def run(args: argparse.Namespace) -> int:
     normed = res.normed_dict()
     scores = {p: sum(normed[p].values()) / len(normed[p]) for p in names}
     summary = {"model": args.model, "scenario": args.scenario, "method": args.method, "params": list(names),
-               "lam": dict(zip(names, res.lam.tolist())), "solver": config.solver, "rtol": float(config.rtol),
+               "lam": dict(zip(names, res.lam.tolist())), "solver": args.solver, "rtol": float(config.rtol),
                "atol": float(config.atol), "t0": float(problem.t0), "t1": float(problem.t1), "n_t": int(res.t.size),
                "num_steps": res.num_steps, "wall_s_incl_compile": wall, "normed_index": normed,
                "ordering_by_mean_over_states": sens.ranking(scores)}  # fmt: skip
@@ -119,24 +140,20 @@ def run(args: argparse.Namespace) -> int:
     written.append(sens.figure_4_2({f"{args.model.upper()} {args.scenario}": res}, out / "sensitivity.png"))
     written.append(_s_figure(res, out / "S.png", f"{args.model.upper()} {args.scenario}: S(t) lam / range ({args.method})"))
     print(f"{res.num_steps} steps, {wall:.2f} s (incl. compilation); ordering: {' > '.join(summary['ordering_by_mean_over_states'])}")
-    print("wrote " + ", ".join(str(p) for p in written))
-    return 0
+    return written
 
 
-def _fig42(args, out: Path, config) -> int:
+def _fig42(args, out: Path, config, names, problems) -> None:
     """Both maximal-flow runs, the six parameters of (4.39), ordering vs Section 4.6."""
     import numpy as np
     from tqdm.auto import tqdm
 
-    from .. import make_model
     from ..analysis import sensitivity as sens
     from ..io import write_json
 
-    names = parse_names(args.params, sens.FIG42_PARAMS)
-    model = make_model("m2")
     runs = {}
-    for sc in tqdm(("m2-disengage-max", "m2-engage-max"), desc="Fig. 4.2 runs", disable=args.no_progress):
-        pr = sens.make_problem(model, sc, names, n_save=args.n_save)
+    for sc in tqdm(tuple(problems), desc="Fig. 4.2 runs", disable=args.no_progress):
+        pr = problems[sc]
         res = sens.sensitivity(pr, args.method, config)
         res.save(out / sc)
         runs[sc] = res
@@ -146,7 +163,7 @@ def _fig42(args, out: Path, config) -> int:
                  for s in runs["m2-disengage-max"].state_names}  # fmt: skip
     order = sens.ranking(both)
     thesis = [p for p in sens.THESIS_ORDER if p in names]
-    result = {"method": args.method, "solver": config.solver, "rtol": float(config.rtol), "params": list(names),
+    result = {"method": args.method, "solver": args.solver, "rtol": float(config.rtol), "params": list(names),
               "normed_index": per_run, "score_mean_over_states_and_runs": both, "ordering": order,
               "ordering_per_state": per_state,
               "ordering_per_run": {sc: sens.ranking({p: float(np.mean(list(per_run[sc][p].values()))) for p in names})
@@ -164,5 +181,3 @@ def _fig42(args, out: Path, config) -> int:
                     title="Normed sensitivity of the states (cf. Fig. 4.2)")  # fmt: skip
     print("\n".join(lines))
     print(f"ordering: {' > '.join(order)}\nthesis:   {' > '.join(thesis)}  (Kendall tau {result['kendall_tau_vs_thesis']:.2f})")
-    print(f"wrote {out / 'fig4_2.json'}, {out / 'fig4_2.md'}, {out / 'fig4_2.png'} and per-run sensitivity.npz/normed.json")
-    return 0

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from ..scenarios import NAMES
+from ._common import UsageError, check_output_dir, positive_float, smoothing_spec, solver_name, staged_output, tolerance, user_input
 
 THESIS_DEVIATION = {  # Fig. 3.7, deviations from the bench measurement [%]
     "m0": {"p_ch": 1.23, "x_pst": 2.63, "total": 2.90},
@@ -28,33 +29,44 @@ def register(sub) -> None:
     p.add_argument("--model", choices=("m0", "m1", "m2", "all"), default="all",
                    help="model to run (default: all three, compared with M0)")  # fmt: skip
     p.add_argument("--scenario", choices=NAMES, default="clutching", help="scenario of MODEL.md 6 (default: clutching)")
-    p.add_argument("--smoothing", default="default",
+    p.add_argument("--smoothing", type=smoothing_spec, default="default",
                    help="'default', 'hard' (exact switches) or a factor on every default width, e.g. 0.1")  # fmt: skip
-    p.add_argument("--rtol", type=float, default=1e-6, help="relative tolerance (default 1e-6)")
-    p.add_argument("--atol", type=float, default=1e-6,
+    p.add_argument("--rtol", type=tolerance, default=1e-6, help="relative tolerance (default 1e-6)")
+    p.add_argument("--atol", type=positive_float, default=1e-6,
                    help="absolute tolerance in units of each state's scale (default 1e-6)")  # fmt: skip
-    p.add_argument("--solver", default="rodas5p",
+    p.add_argument("--solver", type=solver_name, default="rodas5p",
                    help="rodas5p/rodas4 (Rosenbrock, epcjax.solvers._rosenbrock), ros34pw2 (W-method, for derivatives), kvaerno3/4/5 (diffrax implicit), "
                         "tsit5/dopri5/dopri8 (explicit, non-stiff M2 only) (default rodas5p)")  # fmt: skip
-    p.add_argument("--t1", type=float, default=None, help="end time [s] (default: the scenario's horizon)")
-    p.add_argument("--dt-save", type=float, default=1e-4, help="output spacing [s] (default 1e-4)")
+    p.add_argument("--t1", type=positive_float, default=None, help="end time [s] (default: the scenario's horizon)")
+    p.add_argument("--dt-save", type=positive_float, default=1e-4, help="output spacing [s] (default 1e-4)")
     p.add_argument("--out", default="epcjax-out", help="output directory (default ./epcjax-out)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
 
-def _run_one(model_name, scenario, args):
-    from .. import make_model, simulate
+def _prepare(model_name, scenario, args):
+    """The model, scenario setup, horizon, grid and solver settings of one run (raises ValueError on bad input)."""
+    from .. import make_model
     from ..scenarios import get_scenario
-    from ..solvers import SolverConfig, evaluate_outputs
+    from ..solvers import SolverConfig
 
     model = make_model(model_name, smoothing=args.smoothing)
     setup = get_scenario(scenario).setup(model_name)
     t1 = setup.t1 if args.t1 is None else args.t1
+    if not t1 > setup.t0:
+        raise ValueError(f"argument --t1: must be > the scenario's start {setup.t0:g} s, got {t1:g}")
     n_save = int(round((t1 - setup.t0) / args.dt_save)) + 1
+    if n_save < 2:
+        raise ValueError(f"argument --dt-save: must be at most the simulated span {t1 - setup.t0:g} s, got {args.dt_save:g}")
     config = SolverConfig(solver=args.solver, rtol=args.rtol, atol=args.atol)
-    from ..solvers import ROSENBROCK
+    return model, setup, t1, n_save, config
 
+
+def _run_one(model_name, scenario, args, prepared):
+    from .. import simulate
+    from ..solvers import ROSENBROCK, evaluate_outputs
+
+    model, setup, t1, n_save, config = prepared
     # a tqdm bar over simulated time where the run takes long (the diffrax solvers and the hybrid
     # hard mode); the Rosenbrock path runs M0 clutching in well under a second after compiling
     bar = not args.no_progress and (args.solver not in ROSENBROCK or args.smoothing == "hard")
@@ -79,19 +91,37 @@ def _run_one(model_name, scenario, args):
 
 
 def run(args: argparse.Namespace) -> int:
+    out = check_output_dir(args.out)
+    scenario = args.scenario
+    models = ("m0", "m1", "m2") if args.model == "all" else (args.model,)
+    prepared = {}
+    for name in models:
+        if args.model == "all":
+            try:
+                prepared[name] = _prepare(name, scenario, args)
+            except ValueError as err:
+                print(f"skipping {name.upper()}: {err}")
+        else:
+            with user_input():
+                prepared[name] = _prepare(name, scenario, args)
+    if not prepared:
+        raise UsageError(f"no model runs scenario {scenario!r} with these arguments (see the lines above)")
+    with staged_output(out) as stage:
+        written = _run(args, scenario, prepared, stage)
+    print("wrote " + ", ".join(str(out / p.relative_to(stage)) for p in written))
+    return 0
+
+
+def _run(args, scenario, prepared, out: Path) -> list[Path]:
     from ..analysis.deviation import l2_deviation, total_deviation
     from ..io import write_columns, write_json
     from ..plots import chamber_figure, comparison_figure, valve_figure
 
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    scenario = args.scenario
     written: list[Path] = []
-    models = ("m0", "m1", "m2") if args.model == "all" else (args.model,)
     cols_by_model = {}
-    for name in models:
+    for name, prep in prepared.items():
         try:
-            cols, _ = _run_one(name, scenario, args)
+            cols, _ = _run_one(name, scenario, args, prep)
         except ValueError as err:
             if args.model == "all":
                 print(f"skipping {name.upper()}: {err}")
@@ -124,5 +154,4 @@ def run(args: argparse.Namespace) -> int:
                                             title=f"{scenario} on M0: valve signals (cf. Figs. 2.7, 2.9)"))  # fmt: skip
             written.append(chamber_figure(c, out / f"{scenario}-{name}-chamber.png",
                                           title=f"{scenario} on {name.upper()}: chamber and piston (cf. Figs. 2.8, 2.10)"))  # fmt: skip
-    print("wrote " + ", ".join(str(p) for p in written))
-    return 0
+    return written

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from ._common import UsageError, check_output_dir, int_at_least, positive_float, staged_output
+
 
 def register(sub) -> None:
     p = sub.add_parser(
@@ -15,12 +17,12 @@ def register(sub) -> None:
         "residuals), OUT/fig4_1.png, OUT/pitchfork.npz, OUT/pitchfork.png and OUT/stability.json (counts, "
         "critical dead volume, cusp, fold windows, closed-valve simulations and the answer).",
     )
-    p.add_argument("--vd-min", type=float, default=1e-4, help="smallest dead volume [m^3] (default 1e-4)")
-    p.add_argument("--vd-max", type=float, default=4e-3, help="largest dead volume [m^3] (default 4e-3, as Fig. 4.1)")
-    p.add_argument("--n-vd", type=int, default=40, help="dead volumes (default 40)")
-    p.add_argument("--x-max", type=float, default=0.02, help="largest stroke [m] (default 0.02)")
-    p.add_argument("--n-x", type=int, default=161, help="strokes (default 161)")
-    p.add_argument("--n-mass", type=int, default=81, help="gas masses per dead volume in the count (default 81)")
+    p.add_argument("--vd-min", type=positive_float, default=1e-4, help="smallest dead volume [m^3] (default 1e-4)")
+    p.add_argument("--vd-max", type=positive_float, default=4e-3, help="largest dead volume [m^3] (default 4e-3, as Fig. 4.1)")
+    p.add_argument("--n-vd", type=int_at_least(2), default=40, help="dead volumes (default 40)")
+    p.add_argument("--x-max", type=positive_float, default=0.02, help="largest stroke [m] (default 0.02)")
+    p.add_argument("--n-x", type=int_at_least(2), default=161, help="strokes (default 161)")
+    p.add_argument("--n-mass", type=int_at_least(2), default=81, help="gas masses per dead volume in the count (default 81)")
     p.add_argument("--characteristic", choices=("cubic", "pchip"), default="cubic",
                    help="Fl2 of M2: MODEL.md's cubic (default) or M0's PCHIP table")  # fmt: skip
     p.add_argument("--no-sim", action="store_true", help="skip the closed-valve M2 simulations")
@@ -60,6 +62,16 @@ def _simulate(model, V_d: float, progress: bool) -> list[dict]:
 
 
 def run(args: argparse.Namespace) -> int:
+    if not args.vd_min < args.vd_max:
+        raise UsageError(f"argument --vd-max: must be > --vd-min {args.vd_min:g}, got {args.vd_max:g}")
+    out = check_output_dir(args.out)
+    with staged_output(out) as stage:
+        written = _run(args, stage)
+    print("wrote " + ", ".join(str(out / p.relative_to(stage)) for p in written))
+    return 0
+
+
+def _run(args, out: Path) -> list[Path]:
     import equinox as eqx
     import numpy as np
 
@@ -68,8 +80,6 @@ def run(args: argparse.Namespace) -> int:
     from ..characteristic import PchipTable
     from ..io import write_json
 
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     model = make_model("m2")
     if args.characteristic == "pchip":
         model = eqx.tree_at(lambda m: m.params.load, model, PchipTable.default())
@@ -141,5 +151,4 @@ def run(args: argparse.Namespace) -> int:
     for s in sims:
         print(f"  closed valves, {s['label']}: x -> {s['x_end'] * 1e3:.3f} mm (equilibria {[round(v * 1e3, 3) for v in s['x_eq']]} mm)")
     print(answer)
-    print("wrote " + ", ".join(str(p) for p in written))
-    return 0
+    return written

@@ -6,6 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
+from ._common import UsageError, check_output_dir, existing_file, int_at_least, nonnegative_float, positive_float, user_input
 from .sensitivity import add_solver_args, config_from
 
 
@@ -25,11 +26,11 @@ def register(sub) -> None:
     p.add_argument("--model", choices=("m0", "m1", "m2"), default="m2", help="model (default m2)")
     p.add_argument("--scenario", choices=NAMES, default="m2-disengage-max", help="scenario (default m2-disengage-max)")
     p.add_argument("--grid", action="append", default=[], metavar="NAME=SPEC", help="a grid axis (repeatable)")
-    p.add_argument("--members", default=None, help="JSON file: a list of {name: value} dicts")
-    p.add_argument("--t0", type=float, default=None, help="start of the part of the scenario [s]")
-    p.add_argument("--t1", type=float, default=None, help="end time [s] (default: the scenario's horizon)")
-    p.add_argument("--n-save", type=int, default=201, help="output grid points (default 201)")
-    p.add_argument("--chunk-size", type=int, default=256, help="members per vmapped call (default 256)")
+    p.add_argument("--members", type=existing_file, default=None, help="JSON file: a list of {name: value} dicts")
+    p.add_argument("--t0", type=nonnegative_float, default=None, help="start of the part of the scenario [s]")
+    p.add_argument("--t1", type=positive_float, default=None, help="end time [s] (default: the scenario's horizon)")
+    p.add_argument("--n-save", type=int_at_least(2), default=201, help="output grid points (default 201)")
+    p.add_argument("--chunk-size", type=int_at_least(1), default=256, help="members per vmapped call (default 256)")
     p.add_argument("--sort-by", default=None, help="order members by this swept parameter (stiffness bucketing)")
     p.add_argument("--no-resume", action="store_true", help="ignore and delete existing chunk files")
     p.add_argument("--plot-state", default="x_pst", help="state whose final value is plotted (default x_pst)")
@@ -42,9 +43,9 @@ def register(sub) -> None:
 def _plots(res, out: Path, state: str) -> list[Path]:
     import numpy as np
 
-    from ..plots import _plt
+    from ..plots import pyplot
 
-    plt = _plt()
+    plt = pyplot()
     written = []
     final = res.state(state)[..., -1]
     final = np.where(res.ok, final, np.nan)
@@ -87,26 +88,75 @@ def _plots(res, out: Path, state: str) -> list[Path]:
     return written
 
 
+def _read_members(path: str) -> list[dict]:
+    try:
+        members = json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise UsageError(f"argument --members: cannot read {path!r} as JSON: {err}") from err
+    if not (isinstance(members, list) and members and all(isinstance(m, dict) for m in members)):
+        raise UsageError(f"argument --members: {path!r} must hold a non-empty JSON list of {{name: value}} objects")
+    return members
+
+
+def _check_members(model, names, lam) -> None:
+    """Every member builds a valid parameter set (the package's constructors check the values)."""
+    from .. import params as P
+
+    try:  # one batched check; on failure, find the first bad member
+        P.replace(model.params, **{n: lam[:, k] for k, n in enumerate(names)})
+        return
+    except ValueError:
+        pass
+    for k in range(lam.shape[0]):
+        try:
+            P.replace(model.params, **{n: lam[k, j] for j, n in enumerate(names)})
+        except ValueError as err:
+            vals = ", ".join(f"{n}={lam[k, j]:.6g}" for j, n in enumerate(names))
+            raise ValueError(f"sweep member {k} ({vals}) is invalid: {err}") from None
+
+
 def run(args: argparse.Namespace) -> int:
     import jax
+    import numpy as np
 
     from .. import make_model
     from ..analysis.sweep import grid_from_spec, sweep
+    from ..analysis.sensitivity import check_names, make_problem
 
     if bool(args.grid) == bool(args.members):
-        raise SystemExit("give --grid NAME=SPEC (one or more) or --members FILE.json")
-    grid = grid_from_spec(args.grid) if args.grid else None
-    members = json.loads(Path(args.members).read_text()) if args.members else None
-    model = make_model(args.model)
-    out = Path(args.out)
-    n = 1
-    for v in (grid or {}).values():
-        n *= len(v)
-    n = n if grid else len(members)
+        raise UsageError("give --grid NAME=SPEC (one or more) or --members FILE.json")
+    out = check_output_dir(args.out)
+    with user_input("--grid"):
+        grid = grid_from_spec(args.grid) if args.grid else None
+    members = _read_members(args.members) if args.members else None
+    with user_input("--grid" if grid else "--members"):
+        if grid:
+            names = tuple(grid)
+            mesh = np.meshgrid(*[np.asarray(grid[n], dtype=float) for n in names], indexing="ij")
+            lam = np.stack([m.reshape(-1) for m in mesh], axis=-1)
+        else:
+            names = check_names(list(members[0]))
+            for k, m in enumerate(members):
+                if set(m) != set(names):
+                    raise ValueError(f"member {k} sets {sorted(m)}, but member 0 sets {sorted(names)}")
+            try:
+                lam = np.asarray([[float(m[n]) for n in names] for m in members], dtype=float)
+            except (TypeError, ValueError) as err:
+                raise ValueError(f"member values must be numbers: {err}") from None
+        model = make_model(args.model)
+        _check_members(model, names, lam)
+    if args.sort_by is not None and args.sort_by not in names:
+        raise UsageError(f"argument --sort-by: must be one of the swept names {', '.join(names)}, got {args.sort_by!r}")
+    if args.plot_state not in model.state_names:
+        raise UsageError(f"argument --plot-state: must be one of {', '.join(model.state_names)}, got {args.plot_state!r}")
+    with user_input():
+        config = config_from(args)
+        make_problem(model, args.scenario, names, t0=args.t0, t1=args.t1, n_save=args.n_save)
+    n = lam.shape[0]
     print(f"{args.model.upper()} {args.scenario}: {n} members on {len(jax.devices())} device(s) "
           f"({', '.join(str(d) for d in jax.devices())}); chunks of {args.chunk_size}")  # fmt: skip
     res = sweep(model, args.scenario, grid=grid, members=members, t0=args.t0, t1=args.t1, n_save=args.n_save,
-                config=config_from(args), chunk_size=args.chunk_size, out=out, resume=not args.no_resume,
+                config=config, chunk_size=args.chunk_size, out=out, resume=not args.no_resume,
                 sort_by=args.sort_by, progress=not args.no_progress)  # fmt: skip
     written = [out / "sweep.npz", out / "sweep.json"] + _plots(res, out, args.plot_state)
     m = res.meta

@@ -11,18 +11,19 @@ measured position is the first one (MODEL.md 8: C = [1 0 0]).
 
 from __future__ import annotations
 
+import abc
+from typing import Any
+
 import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
+
+from ..validation import as_float_array as _arr
 
 X100 = 10e-3  # m, 100 % stroke of the control tests (Section 5.6, MODEL.md 7)
 X_STAR = (2.8987e5, 0.0, 6.071e-3)  # (B.2): [p_ch Pa, v_pst m/s, x_pst m], linearisation point
 
 Scalar = Float[Array, ""]
-
-
-def _arr(x) -> Array:
-    return jnp.asarray(x, dtype=float)
 
 
 class Measurement(eqx.Module):
@@ -86,6 +87,41 @@ class Command(eqx.Module):
     sigma_min: Scalar
     sigma_max: Scalar
     s: Scalar
+
+
+class PositionController(eqx.Module):
+    """Abstract: the position controller of Fig. 5.1 (LQ, H-infinity, sliding mode): from the
+    state estimate, the reference and the measurement to a mass-flow demand every sample."""
+
+    @abc.abstractmethod
+    def init(self, est: Estimate, ref: RefSample) -> Any:
+        """The controller's internal state at the first sample (a pytree; empty if none)."""
+
+    @abc.abstractmethod
+    def __call__(self, state, est: Estimate, ref: RefSample, meas: Measurement, Ts) -> tuple[Command, Any]:
+        """``(command, next state)`` at one sample; ``Ts`` the sample time [s]."""
+
+
+class Estimator(eqx.Module):
+    """Abstract: the state estimate the position controller uses (the true state or an observer)."""
+
+    @abc.abstractmethod
+    def init(self, meas: Measurement, Ts) -> Any:
+        """The estimator's internal state at the first sample."""
+
+    @abc.abstractmethod
+    def __call__(self, state, meas: Measurement, truth: Estimate, Ts) -> tuple[Estimate, Any]:
+        """``(estimate, next state)`` from the measurement (``truth``: the plant's own state,
+        for full-state feedback)."""
+
+
+class Allocator(eqx.Module):
+    """Abstract: the mass-flow controller of Fig. 5.1, turning a demand sigma_v [kg/s] into the
+    plant's input over one interval (a mass-flow schedule for M2, PWM valve commands for M1/M0)."""
+
+    @abc.abstractmethod
+    def __call__(self, sigma, meas: Measurement, t0, T) -> tuple[Any, Any]:
+        """``(input schedule on [t0, t0 + T], valve command)``."""
 
 
 def percent(x) -> Array:

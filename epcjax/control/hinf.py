@@ -38,7 +38,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ..models import M2, make_model
-from .base import Command, Estimate, Measurement, RefSample, flow_limits
+from .base import Command, Estimate, Measurement, PositionController, RefSample, flow_limits
 from .normal_form import lie_a, lie_b
 
 HINF_X = 5.0  # anti-windup gain [m per kg/s], tuned on M2 (epcjax.control.tuning.tune_hinf, docs/control.md)
@@ -200,7 +200,7 @@ def _aw_gain(Ak, Bk_r, Ck) -> tuple[float, float]:
     return best
 
 
-class HInfController(eqx.Module):
+class HInfController(PositionController):
     """Discrete H-inf controller on the exactly linearised M2 with high-gain anti-windup.
 
     Attributes:

@@ -40,88 +40,13 @@ from jaxtyping import Array, Float, PRNGKeyArray
 
 from ..characteristic import load_force_fl2
 from ..inputs import PAD_TIME, DutySchedule, Input, MassFlowSchedule
-from ..models import M0, M1, M2
+from ..models import M0, M2
 from ..models.base import PlantModel
-from ..physics.ideal_valves import xi_exhaust, xi_load
+from ..models.metered import METER_NAMES, Metered  # noqa: F401  (re-exported: the loop's plant wrapper)
 from ..solvers import SolverConfig, solve
-from .base import X100, Command, Estimate, Measurement, RefSample
+from .base import X100, Allocator, Command, Estimate, Estimator, Measurement, PositionController, RefSample
 from .sequences import Reference
 
-METER_NAMES = ("mass_sl", "mass_bl", "mass_se", "mass_be")  # kg through each valve
-
-
-# ---------------------------------------------------------------------------------------------
-# The metered plant
-# ---------------------------------------------------------------------------------------------
-
-
-class Metered(eqx.Module):
-    """``inner`` plus four states: the mass through each valve [kg] since t0.
-
-    M0: the orifice flows (2.67)-(2.68) of sl, bl, se, be; M1: the ideal-valve flows (3.12)-(3.13)
-    per valve; M2: [max(sigma_v, 0), 0, max(-sigma_v, 0), 0] (no per-valve split). The meters do
-    not feed back into the plant. It provides the `PlantModel` interface that `epcjax.solve`
-    uses (duck-typed: a module, not a subclass, so that ``params``/``smoothing`` stay the inner
-    model's).
-    """
-
-    inner: PlantModel
-
-    @property
-    def meter_rows_like(self) -> str:
-        """For the solver's hot path (`epcjax.solvers._prepare.jacobian_sparsity`): the inner state whose
-        row of df/dz contains each meter's row. A meter's rate is a valve flow and depends on the
-        plant states as the chamber's mass balance does (M0: d m_ch/dt; M1/M2: d p_ch/dt)."""
-        return "m_ch" if "m_ch" in self.inner.state_names else "p_ch"
-
-    @property
-    def n_states(self) -> int:
-        return len(self.state_names)
-
-    @property
-    def name(self) -> str:
-        return self.inner.name
-
-    @property
-    def state_names(self) -> tuple[str, ...]:
-        return tuple(self.inner.state_names) + METER_NAMES
-
-    @property
-    def input_kind(self) -> str:
-        return self.inner.input_kind
-
-    @property
-    def state_scale(self) -> np.ndarray:
-        return np.concatenate([np.asarray(self.inner.state_scale), np.full(4, 1e-4)])
-
-    @property
-    def params(self):
-        return self.inner.params
-
-    @property
-    def smoothing(self):
-        return self.inner.smoothing
-
-    def meter_rates(self, t, y, u) -> Float[Array, "4"]:
-        """Mass flow through each valve [kg/s] at plant state ``y`` under input ``u``."""
-        inner = self.inner
-        if isinstance(inner, M0):
-            return inner._algebraic(y, u)["sigma"]  # (2.67)-(2.68)
-        if isinstance(inner, M1):
-            p, sm = inner.params, inner.smoothing
-            xl, xe = xi_load(y[0], p, sm), xi_exhaust(y[0], p, sm)
-            A_s, A_b = p.small.A_eff, p.big.A_eff
-            return jnp.stack([u[0] * A_s * xl, u[1] * A_b * xl, u[2] * A_s * xe, u[3] * A_b * xe])
-        z = jnp.zeros_like(u)
-        return jnp.stack([jnp.maximum(u, 0.0), z, jnp.maximum(-u, 0.0), z])
-
-    def vector_field(self, t, y, u):
-        n = self.inner.n_states
-        yp = y[:n]
-        return jnp.concatenate([self.inner.vector_field(t, yp, u), self.meter_rates(t, yp, u)])
-
-    def outputs(self, t, y, u):
-        return self.inner.outputs(t, y[: self.inner.n_states], u)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -170,7 +95,7 @@ class ValveCommand(eqx.Module):
 # ---------------------------------------------------------------------------------------------
 
 
-class TrueState(eqx.Module):
+class TrueState(Estimator):
     """Full-state feedback: the plant's own [x_pst, v_pst, dv_pst/dt] and p_ch (no observer;
     Table 5.1's LQ/Hinf/SMC/SMC1-3)."""
 
@@ -186,7 +111,7 @@ class TrueState(eqx.Module):
 # ---------------------------------------------------------------------------------------------
 
 
-class DirectMassFlow(eqx.Module):
+class DirectMassFlow(Allocator):
     """M2: the saturated sigma_v is the plant input, held over the interval."""
 
     def __call__(self, sigma, meas: Measurement, t0, Ts):
@@ -266,9 +191,9 @@ class ClosedLoop(eqx.Module):
     """
 
     plant: PlantModel
-    controller: Any
-    allocator: Any
-    estimator: Any = eqx.field(default_factory=TrueState)
+    controller: PositionController
+    allocator: Allocator
+    estimator: Estimator = eqx.field(default_factory=TrueState)
     Ts: Float[Array, ""] = eqx.field(converter=lambda v: jnp.asarray(v, dtype=float), default=5e-3)
     noise: Float[Array, ""] = eqx.field(converter=lambda v: jnp.asarray(v, dtype=float), default=0.0)
     n_sub: int = eqx.field(static=True, default=10)

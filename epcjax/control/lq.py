@@ -20,7 +20,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ..models import M2, make_model
-from .base import X_STAR, Command, Estimate, Measurement, RefSample, flow_limits
+from .base import X_STAR, Command, Estimate, Measurement, PositionController, RefSample, flow_limits
 
 # Tuned Q (docs/control.md, "LQ tuning"), SI units, with R = 1 (kg/s)^-2:
 # Q = diag(q_p [1/Pa^2], q_v [(s/m)^2], q_x [1/m^2], q_z [1/(m s)^2]).
@@ -59,7 +59,7 @@ def care_residual(Ab, B1, Q, R, P) -> float:
     return float(np.max(np.abs(res)) / max(np.max(np.abs(Q)), 1e-300))
 
 
-class LQServo(eqx.Module):
+class LQServo(PositionController):
     """LQ servo (5.4): u = -K_r (x - x*) - K_z z, z = int (x_ref - x_pst) dt, with anti-windup.
 
     Attributes:

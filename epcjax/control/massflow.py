@@ -40,7 +40,7 @@ from ..inputs import PAD_TIME, DutySchedule
 from ..params import Params, default_params
 from ..physics.ideal_valves import xi_exhaust, xi_load
 from ..smoothing import DEFAULT, Smoothing
-from .base import Measurement
+from .base import Allocator, Measurement
 from .loop import ValveCommand
 
 LUT_FILE = "valve_lut.npz"
@@ -64,7 +64,7 @@ def _params_default():
     return default_params("m0")
 
 
-class StaticDecomposition(eqx.Module):
+class StaticDecomposition(Allocator):
     """Section 5.4.1: the nearest of the seven flow levels of Fig. 5.8, held over the interval.
 
     Attributes:
@@ -144,7 +144,7 @@ def ideal_lut() -> ValveLUT:
                     ratio=jnp.broadcast_to(d, (2, 2, 2, 11)))  # fmt: skip
 
 
-class DynamicDecomposition(eqx.Module):
+class DynamicDecomposition(Allocator):
     """Section 5.4.2: PWM with period T and on-times from the valve characteristics (5.22).
 
     Attributes:

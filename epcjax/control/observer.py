@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from .base import Estimate, Measurement
+from .base import Estimate, Estimator, Measurement
 
 HGO_EPS = 0.0025  # Section 5.5
 HGO_ALPHA = (5.0, 2.5, 1.0)
@@ -65,7 +65,7 @@ def discretise_foh(F, H, Ts: float):
     return E[:n, :n], E[:n, n] , E[:n, n + 1]
 
 
-class HighGainObserver(eqx.Module):
+class HighGainObserver(Estimator):
     """Linear high-gain observer (5.27), sampled every Ts, estimates clipped to `ESTIMATE_BOX`.
 
     Attributes:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..plots import _plt, save
+from ..plots import pyplot, save
 from .base import X100
 
 STYLE = {"LQ": dict(color="tab:blue"), "Hinf": dict(color="tab:green"), "SMC": dict(color="tab:red"),
@@ -19,7 +19,7 @@ STYLE = {"LQ": dict(color="tab:blue"), "Hinf": dict(color="tab:green"), "SMC": d
 def control_figure(results: dict, path, title: str = "") -> Path:
     """Four rows over time: sigma_v [kg/s] with sigma_min/max, p_ch [Pa], x_pst [%] with x_ref,
     error x_ref - x_pst [%] with the +/-3 % band."""
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(4, 1, figsize=(9, 9), sharex=True)
     first = True
     for name, r in results.items():
@@ -54,7 +54,7 @@ def control_figure(results: dict, path, title: str = "") -> Path:
 def valve_characteristics_figure(lut, path, size: int, title: str = "") -> Path:
     """sigma_T/sigma_m versus t_s/T: left over Delta-p at the nominal 24 V, right over U_sup at
     the Delta-p nearest 5 bar (Figs. 5.10-5.11)."""
-    plt = _plt()
+    plt = pyplot()
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
     duty, dp, U, r = (np.asarray(v) for v in (lut.duty, lut.dp, lut.U_sup, lut.ratio))
     j24 = int(np.argmin(np.abs(U - 24.0)))

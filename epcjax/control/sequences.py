@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from ..validation import as_float_array as _arr
 from .base import X100, RefSample
 
 STEP_UP_TIMES = (0.5, 4.5)  # s, 0 -> 100 % (MODEL.md 7)
@@ -34,10 +35,6 @@ TESTS = ("step", "engagement")
 
 N_SEGMENTS = 12  # both tests padded to this many segments (one compiled loop for both)
 _EPS_T = 1e-9  # s: a sample at a jump instant (k Ts, rounded) already sees the new segment
-
-
-def _arr(x) -> Array:
-    return jnp.asarray(x, dtype=float)
 
 
 class Reference(eqx.Module):

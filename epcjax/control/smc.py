@@ -33,7 +33,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ..models import M2, make_model
-from .base import Command, Estimate, Measurement, RefSample, flow_limits
+from .base import Command, Estimate, Measurement, PositionController, RefSample, flow_limits
 from .normal_form import a_of_z, b_of_z
 
 # Tuned values (docs/control.md, "SMC tuning"): lambda [1/s], k [kg/s], Phi [m/s^2].
@@ -51,7 +51,7 @@ def sat(x):
     return jnp.clip(x, -1.0, 1.0)
 
 
-class SlidingMode(eqx.Module):
+class SlidingMode(PositionController):
     """SMC (5.16)-(5.19): u = w_eq u_eq - k sat(s/Phi); ``w_eq = 1`` is the full law (5.19),
     ``w_eq = 0`` the simplified u = -k sat(s/Phi) the thesis selects (a leaf: both share a
     compiled loop and vmap together).

@@ -1,43 +1,169 @@
-"""What every plant model provides (the seam between physics, solving and control)."""
+"""What every plant model provides: the seam between physics, solvers and control.
 
-from __future__ import annotations
+A model maps ``(t, y, u)`` to ``dy/dt`` and declares the facts a solver may use (its Jacobian's
+sparsity, whether fixed steps are safe on it, whether it depends on time other than through its
+input) and what a meter needs (the mass flow through each valve). The solver layer asks the model
+for these; it never names a particular plant.
+"""
 
+
+import abc
 from typing import ClassVar
 
 import equinox as eqx
+from equinox import AbstractVar
+import jax
 import numpy as np
 from jaxtyping import Array, Float
 
+from ..characteristic import PchipTable
 from ..params import Params
 from ..smoothing import Smoothing
 
 
+class Sparsity:
+    """A known sparsity pattern of df/dy and a column colouring of it: columns of one colour
+    touch disjoint rows, so one perturbed evaluation gives all their columns (Curtis-Powell-Reid).
+
+    Attributes:
+        pattern: (n, n) bool, ``pattern[r, j]``: row r depends on y_j.
+        color: (n,) int, the colour of each column.
+
+    Hashable by value, so it can sit in a static field (e.g. of a solver).
+    """
+
+    __slots__ = ("pattern", "color")
+
+    def __init__(self, pattern, color):
+        pattern = np.array(pattern, dtype=bool)
+        color = np.array(color, dtype=int)
+        n = pattern.shape[0]
+        if pattern.shape != (n, n) or color.shape != (n,):
+            raise ValueError(f"Sparsity needs an (n, n) pattern and (n,) colours, got {pattern.shape} and {color.shape}")
+        for c in np.unique(color):  # a valid colouring: columns of one colour share no row
+            if np.any(pattern[:, color == c].sum(axis=1) > 1):
+                raise ValueError(f"Sparsity: the columns of colour {int(c)} share a row, not a valid colouring")
+        pattern.setflags(write=False)
+        color.setflags(write=False)
+        self.pattern, self.color = pattern, color
+
+    def __iter__(self):  # unpacks as the (pattern, color) pair it is
+        return iter((self.pattern, self.color))
+
+    @property
+    def n_colors(self) -> int:
+        return int(self.color.max()) + 1
+
+    def _key(self):
+        return (self.pattern.shape, self.pattern.tobytes(), self.color.tobytes())
+
+    def __hash__(self):
+        return hash(self._key())
+
+    def __eq__(self, other):
+        return isinstance(other, Sparsity) and self._key() == other._key()
+
+    def __repr__(self):
+        return f"Sparsity(n={self.pattern.shape[0]}, nnz={int(self.pattern.sum())}, colors={self.n_colors})"
+
+    def with_rows_like(self, like: int, n_extra: int) -> "Sparsity":
+        """This pattern plus ``n_extra`` appended states whose rates depend on the others as row
+        ``like`` does and on no appended state. The colouring stays valid (each new row is a copy
+        of a row the colouring already separates; the new columns are empty), so the colour
+        count, i.e. the finite-difference Jacobian's evaluations, stays that of this pattern."""
+        n = self.pattern.shape[0]
+        P = np.zeros((n + n_extra, n + n_extra), dtype=bool)
+        P[:n, :n] = self.pattern
+        P[n:, :n] = self.pattern[like]
+        return Sparsity(P, np.concatenate([self.color, np.zeros(n_extra, dtype=int)]))
+
+    @classmethod
+    def dense(cls, n: int) -> "Sparsity":
+        return cls(np.ones((n, n), dtype=bool), np.arange(n))
+
+
 class PlantModel(eqx.Module):
-    """A plant: ``vector_field(t, y, u) -> dy/dt`` plus the metadata the solver and the I/O need.
+    """A plant: ``vector_field(t, y, u) -> dy/dt`` plus what solvers, meters and I/O need.
 
     Class attributes:
-        name: ``"m0"``, ``"m1"`` or ``"m2"``.
+        name: ``"m0"``, ``"m1"``, ``"m2"`` (or a user model's name).
         state_names: MODEL.md's state names, in order.
         input_kind: ``"duty"`` (u = [md_sl, md_bl, md_se, md_be] in [0, 1]) or ``"mass_flow"``
             (u = sigma_v [kg/s]).
         state_scale: typical magnitude of each state, used to scale the solver's tolerances.
+        fixed_steps_safe: whether fixed Rosenbrock steps (``SolverConfig(fixed_steps=N)``) are
+            accurate on this plant (default True).
+        depends_on_time: whether dy/dt depends on t other than through the input (default
+            True, the safe answer; the package's plants are False, so the Rosenbrock stages of a
+            step with a held input skip df/dt).
     """
 
-    params: eqx.AbstractVar[Params]
-    smoothing: eqx.AbstractVar[Smoothing]
+    params: AbstractVar[Params]
+    smoothing: AbstractVar[Smoothing]
 
     name: ClassVar[str]
     state_names: ClassVar[tuple[str, ...]]
     input_kind: ClassVar[str]
     state_scale: ClassVar[np.ndarray]
+    fixed_steps_safe: ClassVar[bool] = True
+    depends_on_time: ClassVar[bool] = True
 
+    @abc.abstractmethod
     def vector_field(self, t, y: Float[Array, " n"], u) -> Float[Array, " n"]:
-        raise NotImplementedError
+        """dy/dt at time ``t`` [s], state ``y`` (SI units, `state_names`), input ``u``."""
 
     def outputs(self, t, y, u) -> dict[str, Array]:
-        """Named algebraic outputs (measured outputs, flows, temperatures) at one instant."""
-        raise NotImplementedError
+        """Named algebraic outputs (measured outputs, flows, temperatures) at one instant (none
+        by default)."""
+        return {}
+
+    def jacobian_sparsity(self) -> Sparsity | None:
+        """The structural pattern of d(vector_field)/dy with a colouring, or ``None`` (dense)."""
+        return None
+
+    def valve_mass_flows(self, t, y, u) -> Float[Array, "4"]:
+        """Mass flow through each valve [sl, bl, se, be] [kg/s] (what a `Metered` plant
+        integrates); a plant without per-valve flows raises NotImplementedError."""
+        raise NotImplementedError(f"{type(self).__name__} does not model per-valve mass flows")
+
+    def meter_row(self) -> int:
+        """The state whose row of df/dy contains each valve flow's dependence on the states
+        (the chamber's mass or pressure balance): the row a meter of the flows copies."""
+        return self.state_names.index("m_ch" if "m_ch" in self.state_names else "p_ch")
+
+    def for_fast_loop(self) -> "PlantModel":
+        """The same model with its load tables precomputed for repeated evaluation
+        (`PchipTable.precomputed`: identical values, no knot-slope recomputation per call)."""
+        is_table = lambda x: isinstance(x, PchipTable)  # noqa: E731
+        return jax.tree_util.tree_map(lambda x: x.precomputed() if is_table(x) else x, self, is_leaf=is_table)
 
     @property
     def n_states(self) -> int:
         return len(self.state_names)
+
+
+class ValveChamberPlant(PlantModel):
+    """A plant made of ``n_valves`` valve blocks of 3 states ``[i, v, x]`` (coil current [A],
+    armature velocity [m/s], stroke [m]) followed by a chamber/piston block, coupled only through
+    the chamber pressure (in a valve's pressure force) and the valve strokes (in the flow areas).
+
+    What the waveform-relaxation scheme (`epcjax.solvers.split_interval`) integrates block by
+    block; M0 is one (Chapter 2: four valves, (2.39) and Table 2.4 the couplings).
+    """
+
+    n_valves: ClassVar[int]
+
+    @abc.abstractmethod
+    def valve_block_rates(self, k, z, md, p_ch) -> Float[Array, "3"]:
+        """d(i, v, x)/dt of valve ``k`` (may be traced) from its states ``z``, its duty ``md`` and
+        the chamber pressure ``p_ch`` [Pa]: rows 3k..3k+2 of `vector_field`."""
+
+    @abc.abstractmethod
+    def chamber_block_rates(self, x_v, yc) -> tuple[Array, Float[Array, " n_valves"]]:
+        """(d yc/dt, valve mass flows [kg/s]) of the chamber/piston block from the valve strokes
+        ``x_v`` (n_valves,) [m] and the block's states ``yc``: the last rows of `vector_field`."""
+
+    @property
+    def chamber_pressure_index(self) -> int:
+        """The index of p_ch within the chamber/piston block."""
+        return self.state_names.index("p_ch") - 3 * self.n_valves

@@ -8,6 +8,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, Float
 
 from ..characteristic import load_force_fl2
 from ..params import Params, Valve, default_params
@@ -15,7 +16,7 @@ from ..physics import chamber, piston, power_stage, valve
 from ..physics.flow import orifice_flow
 from ..smoothing import DEFAULT, Smoothing
 from ..switches import sign
-from .base import PlantModel
+from .base import Sparsity, ValveChamberPlant
 
 VALVES = ("sl", "bl", "se", "be")
 STATE_NAMES = tuple(f"{q}_{j}" for j in VALVES for q in ("i", "v", "x")) + ("m_ch", "p_ch", "v_pst", "x_pst")
@@ -50,7 +51,63 @@ class HybridMode(eqx.Module):
     released: jnp.ndarray = eqx.field(converter=lambda v: jnp.asarray(v, dtype=bool), default=(False,) * 4)
 
 
-class M0(PlantModel):
+class M0Algebraic(eqx.Module):
+    """M0's algebraic variables at one instant (`M0.algebraic`); arrays of shape (4,) are per
+    valve [sl, bl, se, be].
+
+    Attributes:
+        valves: the four `Valve` parameter sets stacked (leaves of shape (4,)).
+        i, v, x: coil currents [A], armature velocities [m/s], strokes [m].
+        m_ch, p_ch, v_pst, x_pst: chamber mass [kg], pressure [Pa], piston velocity [m/s] and
+            stroke [m].
+        V: chamber volume [m^3] (2.23).
+        u_term: terminal voltages [V] (2.43).
+        p_in, p_out: upstream and downstream port pressures [Pa].
+        sigma: valve mass flows [kg/s] (2.67)-(2.68).
+    """
+
+    valves: Valve
+    i: Float[Array, "4"]
+    v: Float[Array, "4"]
+    x: Float[Array, "4"]
+    m_ch: Float[Array, ""]
+    p_ch: Float[Array, ""]
+    v_pst: Float[Array, ""]
+    x_pst: Float[Array, ""]
+    V: Float[Array, ""]
+    u_term: Float[Array, "4"]
+    p_in: Float[Array, "4"]
+    p_out: Float[Array, "4"]
+    sigma: Float[Array, "4"]
+
+
+def _m0_sparsity() -> Sparsity:
+    n = 16
+    P = np.zeros((n, n), dtype=bool)
+    M, PCH, V, X = 12, 13, 14, 15
+    for k in range(4):
+        i, v, x = 3 * k, 3 * k + 1, 3 * k + 2
+        P[i, [i, v, x]] = True
+        P[v, [i, v, x, PCH]] = True
+        P[x, v] = True
+        P[[M, PCH], x] = True
+    P[M, [M, PCH, X]] = True
+    P[PCH, [M, PCH, V, X]] = True
+    P[V, [PCH, V, X]] = True
+    P[X, V] = True
+    color = np.zeros(n, dtype=int)
+    for k in range(4):
+        color[3 * k] = 0
+        color[3 * k + 1] = 1
+        color[3 * k + 2] = 2 + k
+    color[X], color[M], color[PCH], color[V] = 0, 1, 6, 7
+    return Sparsity(P, color)
+
+
+_M0_SPARSITY = _m0_sparsity()
+
+
+class M0(ValveChamberPlant):
     """The detailed model: four valves with power stages, chamber mass and energy, piston.
 
     State (2.46): [i, v, x] for sl, bl, se, be, then m_ch [kg], p_ch [Pa], v_pst [m/s],
@@ -66,9 +123,31 @@ class M0(PlantModel):
     state_names: ClassVar[tuple[str, ...]] = STATE_NAMES
     input_kind: ClassVar[str] = "duty"
     state_scale: ClassVar[np.ndarray] = np.array([1.0, 1.0, 1e-3] * 4 + [1e-3, 1e5, 0.1, 1e-2])
+    depends_on_time: ClassVar[bool] = False
+    n_valves: ClassVar[int] = 4
+    # Fixed Rosenbrock steps diverge on M0: the armatures hit the seat and the stroke stop through
+    # contact forces smoothed over ~1 um (k_c), so the vector field changes its stiffness by orders
+    # of magnitude within a micrometre, and a linearly implicit step whose stage crosses that band
+    # has a Jacobian wrong by orders of magnitude (docs/performance.md, "Fixed steps").
+    fixed_steps_safe: ClassVar[bool] = False
 
-    def _algebraic(self, y, md):
-        """Everything the state equations need: voltages, flows, volume, temperature."""
+    def jacobian_sparsity(self) -> Sparsity:
+        """The structural pattern of M0's Jacobian (MODEL.md 3), coloured with 8 colours.
+
+        Valve k (states i, v, x at 3k..3k+2) depends on its own states and on p_ch (the pressure
+        force of a closed valve); the chamber (m_ch, p_ch) on every valve stroke (flow areas),
+        m_ch, p_ch, v_pst, x_pst; the piston on p_ch, v_pst, x_pst. Colours: all currents and
+        x_pst; all armature velocities and m_ch; each valve stroke; p_ch; v_pst.
+        """
+        return _M0_SPARSITY
+
+    def valve_mass_flows(self, t, y, md):
+        """The orifice flows of sl, bl, se, be [kg/s] (2.67)-(2.68)."""
+        return self.algebraic(y, md).sigma
+
+    def algebraic(self, y, md) -> "M0Algebraic":
+        """The algebraic variables at state ``y`` under duties ``md``: what the state equations
+        and the outputs are made of (`M0Algebraic`)."""
         p, sm = self.params, self.smoothing
         d, c = p.disturbances, p.constants
         valves = _four_valves(p)
@@ -83,34 +162,34 @@ class M0(PlantModel):
         rho_in = jnp.stack([rho_sup, rho_sup, m_ch / V, m_ch / V])
         A = valve.flow_area(x, valves, sm)  # Table 2.4
         sigma = orifice_flow(valves.alpha * A, p_in, rho_in, p_out, c.kappa, sm)  # (2.67)-(2.68)
-        return dict(valves=valves, i=i, v=v, x=x, m_ch=m_ch, p_ch=p_ch, v_pst=v_pst, x_pst=x_pst,
-                    V=V, u_term=u_term, p_in=p_in, p_out=p_out, sigma=sigma)  # fmt: skip
+        return M0Algebraic(valves=valves, i=i, v=v, x=x, m_ch=m_ch, p_ch=p_ch, v_pst=v_pst, x_pst=x_pst,
+                           V=V, u_term=u_term, p_in=p_in, p_out=p_out, sigma=sigma)  # fmt: skip
 
     def vector_field(self, t, y, md):
         """dy/dt of (2.51)-(2.66)."""
         p, sm = self.params, self.smoothing
         d, c = p.disturbances, p.constants
-        a = self._algebraic(y, md)
+        a = self.algebraic(y, md)
         dvalves = valve.valve_rates(
-            a["i"], a["v"], a["x"], md, d.U_sup, a["p_in"], a["p_out"], a["u_term"], a["valves"], c.mu0, sm
+            a.i, a.v, a.x, md, d.U_sup, a.p_in, a.p_out, a.u_term, a.valves, c.mu0, sm
         )  # (2.51)-(2.62), shape (3, 4)
         return jnp.concatenate([dvalves.T.reshape(-1), self._chamber_rates(a)])
 
     def _chamber_rates(self, a):
-        """d(m_ch, p_ch, v_pst, x_pst)/dt (2.63)-(2.66) from `_algebraic`'s dict."""
+        """d(m_ch, p_ch, v_pst, x_pst)/dt (2.63)-(2.66) from `algebraic`."""
         p = self.params
         d, c = p.disturbances, p.constants
-        sigma = a["sigma"]
+        sigma = a.sigma
         sigma_in, sigma_out = sigma[0] + sigma[1], sigma[2] + sigma[3]
         dm = chamber.mass_rate(sigma_in, sigma_out)  # (2.63)
         dp = chamber.pressure_rate(
-            a["p_ch"], a["m_ch"], a["V"], a["v_pst"], sigma_in, sigma_out, d.T_sup, d.T_amb,
+            a.p_ch, a.m_ch, a.V, a.v_pst, sigma_in, sigma_out, d.T_sup, d.T_amb,
             c.kappa, c.R, p.chamber.k_ht, p.chamber.A_ht, p.piston.A_pst,
         )  # (2.64)
         applied, F_c = self.piston_forces(a)
-        friction = self._friction(applied, F_c, a["v_pst"])  # Table 2.6
+        friction = self._friction(applied, F_c, a.v_pst)  # Table 2.6
         dv_pst = piston.acceleration(applied, friction, p.piston)  # (2.65)
-        dx_pst = a["v_pst"]  # (2.66)
+        dx_pst = a.v_pst  # (2.66)
         return jnp.stack([dm, dp, dv_pst, dx_pst])
 
     # --- the blocks of the split scheme (`epcjax.solvers._waveform`) ------------------------------------
@@ -149,16 +228,16 @@ class M0(PlantModel):
         """
         zeros = jnp.zeros_like(x_v)
         y = jnp.concatenate([jnp.stack([zeros, zeros, x_v], axis=-1).reshape(-1), yc])
-        a = self._algebraic(y, zeros)  # the valve currents and velocities do not enter these rows
-        return self._chamber_rates(a), a["sigma"]
+        a = self.algebraic(y, zeros)  # the valve currents and velocities do not enter these rows
+        return self._chamber_rates(a), a.sigma
 
     def piston_forces(self, a):
-        """(applied force without friction [N], friction level F_c [N]) from `_algebraic`'s dict."""
+        """(applied force without friction [N], friction level F_c [N]) from `algebraic`."""
         p = self.params
-        fl2 = load_force_fl2(p.load, p.piston.c_hsp, p.piston.x_hsp0, a["x_pst"])  # Fl - helper spring
-        limit = piston.limit_force(a["x_pst"], a["v_pst"], p.piston, self.smoothing)  # Table 2.5
-        applied = piston.applied_force(a["p_ch"], p.disturbances.p_amb, a["v_pst"], fl2, limit, p.piston)
-        return applied, piston.friction_level(a["p_ch"], p.disturbances.p_amb, p.piston)
+        fl2 = load_force_fl2(p.load, p.piston.c_hsp, p.piston.x_hsp0, a.x_pst)  # Fl - helper spring
+        limit = piston.limit_force(a.x_pst, a.v_pst, p.piston, self.smoothing)  # Table 2.5
+        applied = piston.applied_force(a.p_ch, p.disturbances.p_amb, a.v_pst, fl2, limit, p.piston)
+        return applied, piston.friction_level(a.p_ch, p.disturbances.p_amb, p.piston)
 
     def _friction(self, applied, F_c, v_pst):
         """F_fr [N] in the current `HybridMode` (HM12,1-3 of Table 2.6)."""
@@ -169,11 +248,11 @@ class M0(PlantModel):
     def outputs(self, t, y, md):
         """u_term_* [V], sigma_* [kg/s], T_ch [K], V_ch [m^3] and the measured outputs (2.69)."""
         p = self.params
-        a = self._algebraic(y, md)
-        out = {f"u_term_{j}": a["u_term"][k] for k, j in enumerate(VALVES)}
-        out.update({f"sigma_{j}": a["sigma"][k] for k, j in enumerate(VALVES)})
-        out["T_ch"] = chamber.temperature(a["p_ch"], a["V"], a["m_ch"], p.constants.R)  # (2.25)
-        out["V_ch"] = a["V"]
+        a = self.algebraic(y, md)
+        out = {f"u_term_{j}": a.u_term[k] for k, j in enumerate(VALVES)}
+        out.update({f"sigma_{j}": a.sigma[k] for k, j in enumerate(VALVES)})
+        out["T_ch"] = chamber.temperature(a.p_ch, a.V, a.m_ch, p.constants.R)  # (2.25)
+        out["V_ch"] = a.V
         out["y"] = measured_outputs(y, p)
         return out
 

@@ -11,7 +11,7 @@ import numpy as np
 from ..characteristic import load_force_fl2
 from ..params import Params, default_params
 from ..physics import chamber, piston
-from ..physics.ideal_valves import ideal_valve_flows
+from ..physics.ideal_valves import ideal_valve_flows, xi_exhaust, xi_load
 from ..smoothing import DEFAULT, Smoothing
 from .base import PlantModel
 
@@ -30,6 +30,14 @@ class M1(PlantModel):
     state_names: ClassVar[tuple[str, ...]] = ("p_ch", "v_pst", "x_pst")
     input_kind: ClassVar[str] = "duty"
     state_scale: ClassVar[np.ndarray] = np.array([1e5, 0.1, 1e-2])
+    depends_on_time: ClassVar[bool] = False
+
+    def valve_mass_flows(self, t, y, md):
+        """The ideal-valve flows of sl, bl, se, be [kg/s] (3.12)-(3.13), each valve's share."""
+        p, sm = self.params, self.smoothing
+        xl, xe = xi_load(y[0], p, sm), xi_exhaust(y[0], p, sm)
+        A_s, A_b = p.small.A_eff, p.big.A_eff
+        return jnp.stack([md[0] * A_s * xl, md[1] * A_b * xl, md[2] * A_s * xe, md[3] * A_b * xe])
 
     def vector_field(self, t, y, md):
         """dy/dt of (3.9)-(3.11)."""

@@ -30,6 +30,13 @@ class M2(PlantModel):
     state_names: ClassVar[tuple[str, ...]] = ("p_ch", "v_pst", "x_pst")
     input_kind: ClassVar[str] = "mass_flow"
     state_scale: ClassVar[np.ndarray] = np.array([1e5, 0.1, 1e-2])
+    depends_on_time: ClassVar[bool] = False
+
+    def valve_mass_flows(self, t, y, sigma_v):
+        """[max(sigma_v, 0), 0, max(-sigma_v, 0), 0] [kg/s]: M2 has one total flow, booked on the
+        small valves (no per-valve split)."""
+        z = jnp.zeros_like(sigma_v)
+        return jnp.stack([jnp.maximum(sigma_v, 0.0), z, jnp.maximum(-sigma_v, 0.0), z])
 
     def f(self, y):
         """Drift f(x) (3.19)-(3.21)."""

@@ -36,17 +36,18 @@ import optimistix as optx
 from ..models.m0 import SLIP, STICK, HybridMode
 from ._config import SolverConfig
 from ._integrate import solve_jit
+from ._results import RESULTS, from_code, result_code
 from ._trajectory import Trajectory
 
 V_TOL = 1e-9  # m/s: a slip phase ends once the velocity has reversed by this much
 F_TOL = 1e-6  # N: a stick phase ends once |F_applied| exceeds F_c by this much
-EVENT_CODE = diffrax.RESULTS.event_occurred._value
+EVENT_CODE = int(result_code(RESULTS.event_occurred))
 CURRENTS = np.array([0, 3, 6, 9])  # indices of i_sl, i_bl, i_se, i_be in (2.46)
 V_PST = 14  # index of v_pst in (2.46)
 
 
 def _forces(model, inputs, t, y):
-    a = model._algebraic(y, inputs(t, y, model))
+    a = model.algebraic(y, inputs(t, y, model))
     return model.piston_forces(a)
 
 
@@ -96,7 +97,7 @@ def solve_hybrid(model, inputs, y0, t0, t1, ts, config: SolverConfig, *, progres
 
     Step counts are summed over the phases (``num_phases`` is not part of `Trajectory`; the
     phases are the input intervals split at the friction and current events); ``result_code``
-    is 0 on success, else the failing phase's diffrax code (max_steps if ``max_phases`` phases
+    is success, else the failing phase's result (``RESULTS.max_phases_reached`` if ``max_phases`` phases
     did not reach t1).
     """
     ts_np = np.asarray(ts, dtype=float)
@@ -112,7 +113,7 @@ def solve_hybrid(model, inputs, y0, t0, t1, ts, config: SolverConfig, *, progres
         friction, direction = SLIP, float(np.sign(y[V_PST]))
     else:
         friction, direction = _friction_at_rest(model, inputs, t_start, y)
-    code = diffrax.RESULTS.max_steps_reached._value
+    code = int(result_code(RESULTS.max_phases_reached))
     bar = None
     if progress:  # one bar over simulated time (not one per phase)
         from tqdm.auto import tqdm
@@ -158,7 +159,7 @@ def solve_hybrid(model, inputs, y0, t0, t1, ts, config: SolverConfig, *, progres
         out[~filled] = np.inf
     return Trajectory(
         t=jnp.asarray(ts_np), y=jnp.asarray(out), y_final=jnp.asarray(y),
-        result_code=jnp.asarray(code), t_reached=jnp.asarray(t_start),
+        result=from_code(code), t_reached=jnp.asarray(t_start),
         num_steps=jnp.asarray(steps), num_accepted=jnp.asarray(accepted), num_rejected=jnp.asarray(rejected),
-        model_name=model.name, state_names=model.state_names,
+        model_name=model.name, state_names=model.state_names, path="hybrid",
     )  # fmt: skip

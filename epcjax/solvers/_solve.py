@@ -1,21 +1,16 @@
-"""The one place diffrax is configured: solver, root finder, step control, tolerances, errors.
-
-``solve(model, inputs, y0, t1)`` integrates any plant model under any input and returns a
-`Trajectory` on an output grid. Design points:
+"""``solve(model, inputs, y0, t1)``: integrate any plant model under any input onto an output grid.
 
 * **State scaling.** The solver works on ``z = y / model.state_scale`` (pressures ~1e5 Pa,
   strokes ~1e-3 m, currents ~1 A), so one ``rtol``/``atol`` pair means the same for every state
-  (``atol`` is in units of each state's scale: ``atol=1e-6`` is 0.1 Pa on p_ch and 1 nm on a
-  valve stroke) and the Newton matrices of the implicit solvers are well conditioned.
-* **Jump times.** The input's switching instants go to `diffrax.ClipStepSizeController` as
-  ``jump_ts``: no step straddles a switch.
-* **Failure is reported.** The solve never throws inside ``jit``; the returned trajectory
-  carries diffrax's result code, the time reached and the step counts, and `Trajectory.check`
-  (called by `solve` unless ``throw=False``) raises `SolveError` naming the model, the scenario,
-  the diffrax result and the time reached.
+  (``atol=1e-6`` is 0.1 Pa on p_ch and 1 nm on a valve stroke).
+* **Jump times.** No step straddles one of the input's switching instants.
+* **Failure is a value.** The trajectory carries its `RESULTS` item, the time reached and the
+  step counts; `Trajectory.check` (called by `solve` unless ``throw=False``) raises `SolveError`
+  naming the model, the scenario, the result and the time reached, or, under ``jit``/``vmap``,
+  fails at run time through `equinox.error_if`.
 * **No recompilation** for new parameter values, initial states, input schedules of the same
-  shape, horizons or tolerances: they are all traced leaves; only the model class, the
-  smoothing mode (hard or smooth), the solver choice and the output-grid length are static.
+  shape, horizons or tolerances (traced leaves); static: the model class, the smoothing mode
+  (hard or smooth), the solver object and the output-grid length.
 """
 
 from __future__ import annotations
@@ -82,15 +77,17 @@ def solve(
 ) -> Trajectory:
     """Integrate ``model`` under ``inputs`` from ``y0`` at ``t0`` to ``t1`` [s].
 
-    Hard-mode M0 is solved phase by phase with events (`epcjax.solvers.solve_hybrid`: exact stick-slip and
-    current release), a
-    host-side loop over jitted segments: use smooth models inside ``jit``/``vmap``.
+    A Rosenbrock solver (the default `Rodas5P`) runs in the fused loop; with an event, a
+    progress meter or ``adjoint="direct"`` the same method runs in `diffrax.diffeqsolve`
+    (`Trajectory.path`). Hard-mode M0 is solved phase by phase with events
+    (`epcjax.solvers.solve_hybrid`: exact stick-slip and current release), a host-side loop over
+    jitted segments with the configured solver: use smooth models inside ``jit``/``vmap``.
 
     Args:
         ts: output times (default: ``n_save`` equally spaced points on [t0, t1]).
-        config: `SolverConfig` (default: Rodas5P, rtol = atol = 1e-6; hard-mode M0 phases: Kvaerno5 + Newton).
-        throw: raise `SolveError` on failure (only where values are concrete; inside
-            ``jit``/``vmap`` inspect ``Trajectory.result_code`` instead).
+        config: `SolverConfig` (default: Rodas5P, rtol = atol = 1e-6).
+        throw: raise `SolveError` on failure; under ``jit``/``vmap`` an `equinox.error_if` run-time
+            error instead (pass ``throw=False`` there and inspect ``Trajectory.result``).
         progress: show a tqdm progress bar (a separate compilation).
         scenario: a name for the error message.
     """
@@ -106,7 +103,7 @@ def solve(
     else:
         traj = solve_jit(model, inputs, y0, jnp.asarray(t0, dtype=float), jnp.asarray(t1, dtype=float), ts, config, progress)
     if throw:
-        traj.check(scenario)
+        traj = traj.check(scenario)
     return traj
 
 

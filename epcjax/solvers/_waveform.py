@@ -1,4 +1,5 @@
-"""A split scheme for one PWM interval of M0: the valve blocks apart from the chamber/piston block.
+"""Waveform relaxation over one PWM interval of a valve/chamber plant (M0): the valve blocks
+integrated apart from the chamber/piston block, each with its own steps.
 
     y1, fine = split_interval(model, on, t_off, y0, Ts, config=SolverConfig(rtol=1e-4, atol=1e-4))
 
@@ -30,8 +31,10 @@ env level and halves the speed. Its own error (p_ch held in the valve blocks, th
 is ~1 um / 20 Pa over 40-step rollouts.
 
 Why hand-written: the waveform relaxation over blocks with their own step sizes is not in
-diffrax (its multi-term solvers share one step sequence); the blocks' steps are
-`epcjax.solvers._rosenbrock.integrate`, the package's Rosenbrock loop.
+diffrax (its multi-term solvers share one step sequence); the blocks' steps are the fused
+Rosenbrock loop's, with the configured solver object.
+
+Any `epcjax.models.ValveChamberPlant` can be split this way; the plant declares its block rates.
 
 Differentiable like `epcjax.solve`: ``config.adjoint="forward"`` runs the blocks' loops for
 forward-mode AD, the default ``"recursive"`` the checkpointed loops for reverse mode (the step
@@ -45,19 +48,20 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ..models.m0 import M0
-from . import _prepare, _rosenbrock
+from ..models.base import Sparsity, ValveChamberPlant
+from . import _fused, _prepare
 from ._config import ROSENBROCK, SolverConfig
+from ._results import from_code
 
 GRID = 64  # default grid intervals per interval for the valve strokes (docs/performance.md)
 
 
-def _chamber_sparsity(n_meters: int) -> _rosenbrock.Sparsity:
-    # no rate depends on a meter: the meter columns are zero and share colour 0 with m_ch
-    n = 4 + n_meters
+def _chamber_sparsity(n_chamber: int, n_meters: int) -> Sparsity:
+    # no rate depends on a meter: the meter columns are zero and share colour 0 with the first state
+    n = n_chamber + n_meters
     pattern = np.zeros((n, n), dtype=bool)
-    pattern[:, :4] = True
-    return _rosenbrock.Sparsity(pattern, np.concatenate([np.arange(4), np.zeros(n_meters, int)]))
+    pattern[:, :n_chamber] = True
+    return Sparsity(pattern, np.concatenate([np.arange(n_chamber), np.zeros(n_meters, int)]))
 
 
 def grid_intervals(n_sub: int, grid: int = GRID) -> int:
@@ -78,9 +82,9 @@ def hermite(t, tg, X, V):
 
 
 def split_interval(
-    model: M0,
-    on: Float[Array, "4"],
-    t_off: Float[Array, "4"],
+    model: ValveChamberPlant,
+    on: Float[Array, " n_valves"],
+    t_off: Float[Array, " n_valves"],
     y0: Float[Array, " n"],
     Ts,
     *,
@@ -90,17 +94,20 @@ def split_interval(
     grid: int = GRID,
     sweeps: int = 1,
 ) -> tuple[Float[Array, " n"], dict]:
-    """Integrate M0 over one PWM interval [0, Ts] by the split scheme (module docstring).
+    """Integrate a valve/chamber plant over one PWM interval [0, Ts] by waveform relaxation
+    (module docstring).
 
     Args:
-        model: an `M0` (its params and smoothing).
-        on: (4,) 1 for the valves [sl, bl, se, be] switched on at the interval start, else 0.
-        t_off: (4,) their switch-off instants after the interval start [s]; >= Ts keeps a valve
-            on to the end (as `epcjax.control.loop.ValveCommand`).
-        y0: M0's 16 states (2.46), followed by the four valve-mass meters [kg] if ``meters``.
+        model: a `ValveChamberPlant` (M0).
+        on: (n_valves,) 1 for the valves ([sl, bl, se, be] on M0) switched on at the interval
+            start, else 0.
+        t_off: (n_valves,) their switch-off instants after the interval start [s]; >= Ts keeps
+            a valve on to the end (as `epcjax.control.loop.ValveCommand`).
+        y0: the plant's states (M0: 16, (2.46)), followed by one valve-mass meter per valve [kg]
+            if ``meters``.
         Ts: the interval length [s].
-        config: a Rosenbrock `SolverConfig` (``solver`` "rodas5p", "rodas4" or "ros34pw2");
-            rtol, atol (scaled by M0's state scale), dt0 and max_steps apply to every block.
+        config: a `SolverConfig` with a Rosenbrock solver (`Rodas5P`, `Rodas4`, `ROS34PW2`);
+            rtol, atol (scaled by the plant's state scale), dt0 and max_steps apply to every block.
         n_sub: also return the states at i Ts / n_sub, i = 0..n_sub-1 (static).
         meters: y0 carries the meters (the mass through each valve since they were zeroed),
             integrated in the chamber block (static).
@@ -108,14 +115,14 @@ def split_interval(
         sweeps: waveform-relaxation sweeps (static, >= 1).
 
     Returns:
-        ``(y1, fine)``: the state at Ts and dict(y (n_sub, n), result_code (0 = success, else
-        the first block failure's diffrax code), num_steps (the chamber block's steps plus the
+        ``(y1, fine)``: the state at Ts and dict(y (n_sub, n), result (a `RESULTS` item: success,
+        else the first block failure's), result_code (its integer), num_steps (the chamber block's steps plus the
         most any valve block took in the last sweep), valve_steps (4,), chamber_steps).
     """
-    if not isinstance(model, M0):
-        raise TypeError(f"split_interval splits M0's valve blocks off; got a {type(model).__name__}")
-    if config.solver not in ROSENBROCK:
-        raise ValueError(f"split_interval needs a Rosenbrock solver {sorted(ROSENBROCK)}, got {config.solver!r}")
+    if not isinstance(model, ValveChamberPlant):
+        raise TypeError(f"split_interval splits a ValveChamberPlant's valve blocks off (M0); got a {type(model).__name__}")
+    if not config.is_rosenbrock:
+        raise ValueError(f"split_interval needs a Rosenbrock solver {sorted(ROSENBROCK)}, got {config.solver_name!r}")
     if config.fixed_steps:
         raise ValueError(f"split_interval is adaptive; got SolverConfig.fixed_steps={config.fixed_steps}")
     if config.adjoint == "direct":
@@ -128,20 +135,24 @@ def split_interval(
     if n_sub < 1:
         raise ValueError(f"n_sub must be >= 1, got {n_sub}")
     model = _prepare.prepare_model(model)
-    n_m = 4 if meters else 0
+    nv_, n = model.n_valves, model.n_states
+    nvs = 3 * nv_  # the valve blocks' states come first
+    n_m = nv_ if meters else 0
     y0 = jnp.asarray(y0, float)
-    if y0.shape != (16 + n_m,):
-        raise ValueError(f"y0 must have shape ({16 + n_m},) (M0{' + 4 meters' if meters else ''}), got {y0.shape}")
-    scale = np.asarray(M0.state_scale, dtype=float)
-    vscale = jnp.asarray(scale[:12].reshape(4, 3))
-    cscale = jnp.asarray(np.concatenate([scale[12:], np.full(n_m, 1e-4)]))  # meters as `Metered`
+    if y0.shape != (n + n_m,):
+        raise ValueError(f"y0 must have shape ({n + n_m},) ({model.name.upper()}{f' + {n_m} meters' if meters else ''}), "
+                         f"got {y0.shape}")  # fmt: skip
+    scale = np.asarray(model.state_scale, dtype=float)
+    vscale = jnp.asarray(scale[:nvs].reshape(nv_, 3))
+    cscale = jnp.asarray(np.concatenate([scale[nvs:], np.full(n_m, 1e-4)]))  # meters as `Metered`
+    ip = model.chamber_pressure_index
     G = grid_intervals(n_sub, grid)
     Ts = jnp.asarray(Ts, float)
     tg = Ts * jnp.arange(G + 1) / G
-    tab = ROSENBROCK[config.solver]
     kind = "lax" if config.adjoint == "forward" else "checkpointed"
     opts = dict(rtol=config.rtol, atol=config.atol, dt0=config.dt0, pcoeff=config.pcoeff, icoeff=config.icoeff,
-                max_steps=config.max_steps, kind=kind, tableau=tab, checkpoints=config.checkpoints)  # fmt: skip
+                max_steps=config.max_steps, kind=kind, solver=config.solver, control=config.step_control,
+                checkpoints=config.checkpoints)  # fmt: skip
     on = jnp.asarray(on, float) > 0.5
     t_off = jnp.asarray(t_off, float)
     switches = on & (t_off < Ts)
@@ -152,28 +163,28 @@ def split_interval(
     def chamber_block(zc0, X, V):
         return _chamber_solve(model, zc0, cscale, X, V, tg, meters, opts)
 
-    yv0 = y0[:12].reshape(4, 3)
-    p_ch = jnp.full((G + 1,), y0[13])
+    yv0 = y0[:nvs].reshape(nv_, 3)
+    p_ch = jnp.full((G + 1,), y0[nvs + ip])
     codes = []
     for sweep in range(sweeps):
         ys_v, zv, nv, cv = jax.vmap(valve_block, in_axes=(0, 0, 0, None, None))(
-            jnp.arange(4), yv0, vscale, p_ch, sweep == 0
+            jnp.arange(nv_), yv0, vscale, p_ch, sweep == 0
         )
-        ys_c, zc, nc, cc = chamber_block(y0[12:], ys_v[:, :, 2].T, ys_v[:, :, 1].T)
-        p_ch = ys_c[:, 1]
+        ys_c, zc, nc, cc = chamber_block(y0[nvs:], ys_v[:, :, 2].T, ys_v[:, :, 1].T)
+        p_ch = ys_c[:, ip]
         codes += [cv, cc[None]]
     code = jnp.concatenate(codes)
-    first_bad = jnp.argmax(code != _rosenbrock.SUCCESS)
-    result = jnp.where(jnp.any(code != _rosenbrock.SUCCESS), code[first_bad], _rosenbrock.SUCCESS)
+    first_bad = jnp.argmax(code != _fused.SUCCESS)
+    result = jnp.where(jnp.any(code != _fused.SUCCESS), code[first_bad], _fused.SUCCESS).astype(jnp.int32)
     y1 = jnp.concatenate([zv.reshape(-1), zc])
     every = G // n_sub
-    fine = jnp.concatenate([ys_v[:, ::every][:, :n_sub].transpose(1, 0, 2).reshape(n_sub, 12),
+    fine = jnp.concatenate([ys_v[:, ::every][:, :n_sub].transpose(1, 0, 2).reshape(n_sub, nvs),
                             ys_c[::every][:n_sub]], axis=1)  # fmt: skip
-    return y1, dict(y=fine, result_code=result.astype(jnp.int32), num_steps=nc + jnp.max(nv),
+    return y1, dict(y=fine, result=from_code(result), result_code=result, num_steps=nc + jnp.max(nv),
                     valve_steps=nv, chamber_steps=nc)  # fmt: skip
 
 
-def _valve_solve(model: M0, k, z0, vs, on_k, t_off_k, switches_k, p_ch, held: bool, tg, opts: dict):
+def _valve_solve(model: ValveChamberPlant, k, z0, vs, on_k, t_off_k, switches_k, p_ch, held: bool, tg, opts: dict):
     """Valve ``k``'s block over [0, tg[-1]] (step 1 of the module docstring): states on ``tg``,
     final state, steps, result code. ``p_ch`` (G+1,) [Pa] on ``tg``; ``held``: use p_ch[0]."""
 
@@ -187,23 +198,24 @@ def _valve_solve(model: M0, k, z0, vs, on_k, t_off_k, switches_k, p_ch, held: bo
         return f
 
     jumps = jnp.where(switches_k, t_off_k, jnp.inf)[None]  # inf: no switch-off inside the interval
-    res = _rosenbrock.integrate(step_rhs, z0 / vs, tg[0], tg[-1], tg, jumps, autonomous=held, **opts)
+    res = _fused.integrate(step_rhs, z0 / vs, tg[0], tg[-1], tg, jumps, autonomous=held, **opts)
     return res.ys * vs, res.z_final * vs, res.num_steps, res.result
 
 
-def _chamber_solve(model: M0, zc0, cscale, X, V, tg, meters: bool, opts: dict):
+def _chamber_solve(model: ValveChamberPlant, zc0, cscale, X, V, tg, meters: bool, opts: dict):
     """The chamber/piston block (and the meters) over [0, tg[-1]] (step 2 of the module
-    docstring), the strokes from `hermite` of X, V (G+1, 4) [m, m/s] on ``tg``."""
+    docstring), the strokes from `hermite` of X, V (G+1, n_valves) [m, m/s] on ``tg``."""
+    n_c = model.n_states - 3 * model.n_valves
 
     def step_rhs(t_start, t_stop):
         def f(t, z):
             yc = z * cscale
-            rates, sigma = model.chamber_block_rates(hermite(t, tg, X, V), yc[:4])
+            rates, sigma = model.chamber_block_rates(hermite(t, tg, X, V), yc[:n_c])
             return (jnp.concatenate([rates, sigma]) if meters else rates) / cscale
 
         return f
 
-    sparsity = _chamber_sparsity(zc0.shape[0] - 4)
-    res = _rosenbrock.integrate(step_rhs, zc0 / cscale, tg[0], tg[-1], tg, None, autonomous=False, sparsity=sparsity,
+    sparsity = _chamber_sparsity(n_c, zc0.shape[0] - n_c)
+    res = _fused.integrate(step_rhs, zc0 / cscale, tg[0], tg[-1], tg, None, autonomous=False, sparsity=sparsity,
                                 **opts)  # fmt: skip
     return res.ys * cscale, res.z_final * cscale, res.num_steps, res.result

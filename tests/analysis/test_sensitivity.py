@@ -95,11 +95,33 @@ def test_reverse_gradient_matches_contracted_jacfwd(worker):
 
 
 def test_x_pst_more_sensitive_to_A_pst_than_k_pst_both_directions(worker):
-    """The robust part of Fig. 4.2: x_pst depends more on A_pst than on k_pst, both directions
-    (full maximal-flow runs at the working tolerance)."""
+    """Part of Fig. 4.2: x_pst depends more on A_pst than on k_pst, both directions (full
+    maximal-flow runs at the working tolerance); the ranking itself is the next test."""
     for scenario, s in worker("m2")["normed_working"].items():
         assert s["A_pst"]["x_pst"] > 3.0 * s["k_pst"]["x_pst"], (scenario, s)
         assert s["A_pst"]["p_ch"] > s["k_pst"]["p_ch"], (scenario, s)
+
+
+def test_x_pst_ranking_of_fig_4_2_against_the_thesis(worker):
+    """Fig. 4.2's ranking: the six parameters ordered by their normed sensitivity (4.40) averaged
+    over the three states and both maximal-flow runs (as bench/results/analysis/fig42 ranks
+    them), against the thesis' order `THESIS_ORDER`. A_pst and V_d are the top two, as in the
+    thesis, and Kendall's tau (computed here by scipy) is >= 11/15 = 0.73: at most two of the 15
+    pairs discordant (today exactly two: T_amb/p_amb and k_pst/m_pst swapped).
+    Caught: `ranking` sorting ascending (tau -0.73), lambda left out of (4.40) (V_d first, A_pst
+    second to last)."""
+    from scipy.stats import kendalltau
+
+    normed = worker("m2")["normed_working"]
+    assert set(normed) == {"m2-disengage-max", "m2-engage-max"}
+    mean = {p: float(np.mean([normed[sc][p][x] for sc in normed for x in ("p_ch", "v_pst", "x_pst")]))
+            for p in sens.FIG42_PARAMS}  # fmt: skip
+    order = sens.ranking(mean)
+    assert order[:2] == ["A_pst", "V_d"], order
+    ranks = [order.index(p) for p in sens.THESIS_ORDER]
+    tau = kendalltau(range(len(ranks)), ranks).statistic
+    assert tau >= 11 / 15 - 1e-12, (order, tau)
+    assert sens.kendall_tau(order, sens.THESIS_ORDER) == pytest.approx(tau, abs=1e-12)
 
 
 def test_save_writes_the_cli_layout(worker):
@@ -112,8 +134,15 @@ def test_save_writes_the_cli_layout(worker):
     assert list(z["param_names"]) == list(sens.FIG42_PARAMS)
     normed = json.loads(open(f"{out}/normed.json").read())
     assert set(normed) == set(sens.FIG42_PARAMS)
-    s = np.asarray(sens.normed_index(z["t"], z["y"], z["S"], z["lam"]))
-    assert normed["A_pst"]["x_pst"] == pytest.approx(float(s[0, 2]), rel=1e-12)
+    # (4.40) written again here (not `normed_index`, which wrote the file): trapezoidal rms of
+    # S over [t0, t1], times |lambda|, over the state's span (caught: the file written from S
+    # without lambda, or with the rms over samples instead of time)
+    t, y, S, lam = (np.asarray(z[k], float) for k in ("t", "y", "S", "lam"))
+    rms = np.sqrt(np.trapezoid(S**2, t, axis=0) / (t[-1] - t[0]))  # (n, p)
+    expect = rms * np.abs(lam)[None, :] / np.ptp(y, axis=0)[:, None]
+    for k, p in enumerate(z["param_names"]):
+        for j, x in enumerate(z["state_names"]):
+            assert normed[str(p)][str(x)] == pytest.approx(float(expect[j, k]), rel=1e-9), (p, x)
 
 
 def test_unknown_parameter_names_the_value_and_the_allowed_ones(m2):
@@ -146,6 +175,17 @@ def test_normed_index_closed_form():
     S = np.stack([3.0 * t, -1.5 * t], axis=1)[:, :, None]
     s = np.asarray(sens.normed_index(t, y, S, np.asarray([0.5])))
     np.testing.assert_allclose(s[0], [3.0 * 2 * 0.5 / (2 * np.sqrt(3)), 1.5 * 2 * 0.5 / (2 * np.sqrt(3))], rtol=1e-7)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.permutations(list(sens.THESIS_ORDER)), st.permutations(list(sens.THESIS_ORDER)))
+def test_kendall_tau_equals_scipys(a, b):
+    """Against scipy.stats.kendalltau of the two rank vectors (no ties). Caught: discordant pairs
+    counted twice, the denominator n^2 instead of n (n - 1) / 2."""
+    from scipy.stats import kendalltau
+
+    ref = kendalltau([a.index(n) for n in a], [b.index(n) for n in a]).statistic
+    assert sens.kendall_tau(a, b) == pytest.approx(ref, abs=1e-12)
 
 
 def test_kendall_tau():

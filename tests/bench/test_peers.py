@@ -73,3 +73,35 @@ def test_scipy_peer_runs():
     r = peers.ScipyPeer("m2", "LSODA", rtol=1e-6, atol=1e-6).solve()
     ref = peers.CasadiPeer("m2", rtol=1e-10, atol=1e-10).solve()
     assert peers.error(r.y, ref.y, "m2") < 1e-4
+
+
+# Short parts of three scenarios, from their initial states: the valves' switch-on (and in
+# clutching the load valves' switch-off at 0.24 s with the avalanche, release and closing).
+M0_PARTS = {"disengage-small": 0.1, "engage-both": 0.1, "clutching": 0.3}
+
+
+@pytest.mark.parametrize("scenario", list(M0_PARTS))
+def test_m0_trajectories_agree_with_the_cvodes_peer(scenario):
+    """M0 against CVODES on the peer model (bench/peers.py: M0 written again without project
+    imports, the same smooth switches and default widths), both at rtol = atol = 1e-10, every
+    one of the 16 states (currents included), on the session's output grid (N_SAVE; the solve
+    reuses the scenario runs' compilation).
+
+    Measured (largest over states of the RMS difference in units of the state scale,
+    `peers.error`): 8e-9 (disengage-small), 3e-9 (engage-both), 1.8e-8 (clutching to 0.3 s);
+    largest single difference 9e-7 (v_bl at its stop). Bounds 1e-7 RMS and 1e-5 pointwise.
+    Caught (epcjax changed, the peer not): the contact damping k_cv 400 -> 440 N s/m (RMS 4e-4
+    to 6e-4), the smoothing widths doubled (9e-4 to 9e-3), R_mag + 0.1 % (9e-4).
+    """
+    from tests.conftest import N_SAVE
+
+    t1 = M0_PARTS[scenario]
+    ref = peers.CasadiPeer("m0", rtol=1e-10, atol=1e-10, scenario=scenario, t1=t1, n_save=N_SAVE).solve()
+    tr = epcjax.simulate(epcjax.make_model("m0"), scenario, t1=t1, n_save=N_SAVE,
+                         config=epcjax.SolverConfig(rtol=1e-10, atol=1e-10))  # fmt: skip
+    np.testing.assert_allclose(np.asarray(tr.t), ref.t, rtol=0, atol=1e-15)
+    y = np.asarray(tr.y)
+    assert peers.error(y, ref.y, "m0") < 1e-7
+    assert np.max(np.abs(y - ref.y) / peers.SCALE["m0"]) < 1e-5
+    # the part is not trivial: the valves move and the chamber pressure changes
+    assert np.ptp(ref.y[:, 13]) > 1e4 and np.max(np.abs(ref.y[:, 0:12:3])) > 1.0

@@ -32,9 +32,35 @@ def test_bilinear_map_preserves_the_frequency_response():
         assert np.allclose(Gd, Gw, rtol=1e-9, atol=1e-9)
 
 
+def _closed_loop_A(P, K, n_meas=2, n_con=1):
+    """The closed loop's A matrix, interconnected by hand (not python-control's lft): the last
+    ``n_con`` inputs of P are K's outputs u, the last ``n_meas`` outputs of P are K's inputs y,
+    u = Ck xk + Dk y, y = C2 x + D22 u."""
+    A, B, C, D = (np.asarray(M, float) for M in (P.A, P.B, P.C, P.D))
+    Ak, Bk, Ck, Dk = (np.asarray(M, float) for M in (K.A, K.B, K.C, K.D))
+    B2, C2, D22 = B[:, -n_con:], C[-n_meas:, :], D[-n_meas:, -n_con:]
+    Q = np.linalg.inv(np.eye(n_con) - Dk @ D22)  # u = Q (Ck xk + Dk C2 x)
+    u_x, u_xk = Q @ Dk @ C2, Q @ Ck
+    y_x, y_xk = C2 + D22 @ u_x, D22 @ u_xk
+    return np.block([[A + B2 @ u_x, B2 @ u_xk], [Bk @ y_x, Ak + Bk @ y_xk]])
+
+
 def test_synthesis_stabilises_the_generalised_plant():
+    """The closed loop of the w-plane generalised plant with the reduced and with the
+    residualised full controller has all eigenvalues in the open left half plane (computed here from a hand-built
+    interconnection, not the synthesis' own "stable" flag). Caught: the controller's sign
+    flipped (positive feedback: eigenvalues in the right half plane)."""
+    from epcjax.control.hinf import residualize_fast
+
     syn = synthesize(order=5, Ts=5e-3)
     assert np.isfinite(syn["gamma"]) and syn["gamma"] > 0
+    # the reduced controller and the residualised one the synthesis' norms use (the raw hinfsyn
+    # controller, with its mode near -1.2e13 rad/s, is too ill-conditioned for this: its
+    # hand-built loop shows an eigenvalue at +82 rad/s; largest real part today: -1.0 for both)
+    for K in (syn["K"], residualize_fast(syn["K_full"])):
+        eig = np.linalg.eigvals(_closed_loop_A(syn["P"], K))
+        assert eig.size == syn["P"].nstates + K.nstates
+        assert np.max(eig.real) < 0, np.max(eig.real)
     assert syn["norms_slow"]["stable"] and syn["norms_reduced"]["stable"]
     assert syn["K"].nstates == 5
     # the reduced controller's closed-loop norm stays within 10 % of the full one's

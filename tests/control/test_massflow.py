@@ -80,7 +80,10 @@ def test_ic1_never_violated(commands, sigma, p_ch, p_sup, U_sup):
             assert (on[:2].max() > 0) == (sigma > 0)
 
 
-def test_lut_is_monotone_and_invertible(lut):
+def test_lut_is_monotone_and_duty_for_inverts_ratio_at(lut):
+    """The table's own consistency (not its physics): monotone from 0 to 1, and `duty_for` is
+    the inverse of `ratio_at` on it. The table's values against the valve model are checked by
+    bench/results/control/lut_check.md."""
     r = np.asarray(lut.ratio)
     assert np.all(np.diff(r, axis=-1) >= 0) and np.all(r[..., 0] == 0) and np.all(r[..., -1] == 1)
     for size in (0, 1):

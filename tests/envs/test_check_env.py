@@ -26,13 +26,19 @@ def test_check_env_m0_and_one_step_of_physics():
     obs, r, te, tr, info = env.step(3)  # combination 3 of Fig. 5.8: both load valves open for 5 ms
     assert not info["failure"]
     assert info["actuations"] == 2 and info["air_kg"] > 0
-    assert np.all(np.isfinite(obs)) and np.isfinite(r)
     assert env.core.integrator_kind == "split"  # the M0 default (epcjax.solvers._waveform)
-    # a plant the split scheme cannot integrate: truncated with info["failure"], finite numbers
-    env._state = eqx.tree_at(lambda s: s.plant.chamber.V_d, env.state, np.nan)
+    # a plant the split scheme cannot integrate: reported (info["failure"]), the
+    # episode truncated, the state held at its previous value bit for bit (the observation and
+    # reward are cleaned by design, so their finiteness proves nothing and is not asserted).
+    # Caught: the hold removed (info's x_pst/p_ch would be NaN), failure not truncating.
+    before = env.state
+    bad = eqx.tree_at(lambda s: s.plant.chamber.V_d, before, np.nan)
+    env._state = bad
     obs, r, te, tr, info = env.step(3)
     assert tr and not te and info["failure"]
-    assert np.all(np.isfinite(obs)) and np.isfinite(r)
+    y_bad = np.asarray(bad.y)
+    assert info["x_pst"] == float(y_bad[15]) and info["p_ch"] == float(y_bad[13])  # M0: x_pst, p_ch
+    assert info["episode_length"] == int(bad.k) + 1 and info["air_kg"] == 0.0
 
 
 def test_render_rgb_array_shows_the_recent_trajectory(m2_env):

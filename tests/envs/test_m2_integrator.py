@@ -6,7 +6,7 @@ import jax
 import numpy as np
 import pytest
 
-from envs._jit import jit
+from envs.jit import jit
 from envs.core import ClutchCore, make_core
 
 

@@ -32,7 +32,7 @@ def flow_env(short_ref):
             a0 = jnp.clip(jnp.nan_to_num(a[0]), -1.0, 1.0)
             demand = jnp.where(a0 >= 0, a0 * hi, -a0 * lo)
             return s1, dict(act=info["actuations"], sigma=info["sigma"], debt=s1.flow_debt, demand=demand,
-                            bad=info["bad_action"], obs_ok=jnp.all(jnp.isfinite(s1.obs)), hi=hi, lo=lo)  # fmt: skip
+                            bad=info["bad_action"], valves=info["valves_on"], hi=hi, lo=lo)  # fmt: skip
 
         return jax.lax.scan(body, s0, actions)[1]
 
@@ -66,12 +66,20 @@ def test_the_debt_closes_the_mass_balance_and_pulses_are_merged(flow_env):
     np.testing.assert_array_equal(plain["sigma"], plain["demand"])
 
 
-def test_nan_actions_are_counted_and_leave_the_debt_alone(flow_env):
+def test_nan_actions_are_counted_close_the_valves_and_leave_the_debt_alone(flow_env):
+    """A NaN action is reported (``bad_action`` on exactly the NaN intervals), commands no flow
+    and no valve there, and leaves the modulator's debt as it was. (The observation is cleaned
+    by design, so its finiteness is not evidence and is not asserted.)
+    Caught: the NaN passed on to the decoder as a demand (sigma NaN, not 0), the flag raised on
+    the wrong intervals, the debt charged with the NaN interval."""
     core, params, run = flow_env
     acts = jnp.asarray([[0.02], [jnp.nan], [0.02]] * 10)
     out = jax.tree_util.tree_map(np.asarray, run(acts, params.replace(pulse_fraction=0.1)))
-    assert out["bad"].sum() == 10 and out["obs_ok"].all()
     nan_steps = np.arange(N) % 3 == 1
+    np.testing.assert_array_equal(out["bad"], nan_steps)
+    assert np.all(out["sigma"][nan_steps] == 0.0) and np.all(out["act"][nan_steps] == 0)
+    assert np.all(out["valves"][nan_steps] == 0.0)
+    assert out["act"][~nan_steps].sum() > 0  # the finite demands do pulse (the check is not vacuous)
     np.testing.assert_array_equal(out["debt"][nan_steps], out["debt"][np.roll(nan_steps, -1)])
 
 

@@ -105,18 +105,47 @@ def test_out_of_range_actions_are_clipped_and_nan_closes_the_valves(m1):
     assert bool(c["bad_action"]) and int(c["actuations"]) == 0
 
 
-def test_solver_failure_truncates_with_info_failure_and_no_nan(m2_env):
+def test_solver_failure_is_reported_truncates_and_holds_the_state(m2_env):
+    """A NaN entering the plant (V_d = NaN) is reported, not cleaned: the solver really fails on
+    it (its own result code or a non-finite state, solved directly), the env's info says
+    ``failure``, the episode is truncated (not terminated), and the state is held at its previous
+    value, bit for bit. A healthy step from the same state changes the state and reports no
+    failure (so "held" is not vacuous). The env cleans its observation and reward by design
+    (``nan_to_num``/``clip``), so finiteness of those is no evidence and is not asserted.
+
+    Caught: the env cleaning the plant's NaN before judging it (``_advance`` returning
+    ``nan_to_num`` of its state with code 0: ``failure`` false), the hold removed (``y1`` not
+    replaced on failure: the held-state check fails), and failure not truncating.
+    """
+    import epcjax
+
     env = m2_env
     env.reset(seed=0)
-    bad = eqx.tree_at(lambda s: s.plant.chamber.V_d, env.state, np.nan)  # a plant that cannot be integrated
-    obs, s1, r, te, tr, info = env._step_fn(jax.random.PRNGKey(0), bad, np.array([1.0]), env.params)
+    good = env.state
+    bad = eqx.tree_at(lambda s: s.plant.chamber.V_d, good, np.nan)  # a plant that cannot be integrated
+    # the solver itself, on the same plant: it fails (result code) or returns a non-finite state
+    raw = epcjax.solve(epcjax.make_model("m2", params=bad.plant), epcjax.DutySchedule.constant([1.0, 1.0, 0.0, 0.0]),
+                       np.asarray(good.y)[:3], 0.005, n_save=2, throw=False)  # fmt: skip
+    assert int(raw.result_code) != 0 or not np.all(np.isfinite(np.asarray(raw.y)))
+    key = jax.random.PRNGKey(0)
+    _, ok_state, _, te0, tr0, ok = env._step_fn(key, good, np.array([1.0]), env.params)
+    assert not bool(ok["failure"]) and not bool(tr0) and not bool(ok_state.failed)
+    assert float(ok["p_ch"]) != float(np.asarray(good.y)[1])  # the healthy step moves the plant
+    obs, s1, r, te, tr, info = env._step_fn(key, bad, np.array([1.0]), env.params)
     assert bool(info["failure"]) and bool(info["done"]) and bool(tr) and not bool(te)
-    assert np.all(np.isfinite(np.asarray(info["final_obs"]))) and np.isfinite(float(r))
-    # through the gymnasium API: truncated, info["failure"], finite numbers
+    assert int(info["episode_length"]) == int(bad.k) + 1
+    # the interval's end state is the held one, bit for bit (the step then auto-resets: s1 is the
+    # next episode's first state, so the held state is read from the interval's info)
+    names = list(epcjax.make_model("m2").state_names)
+    y_bad = np.asarray(bad.y)
+    assert float(info["x_pst"]) == float(y_bad[names.index("x_pst")])
+    assert float(info["p_ch"]) == float(y_bad[names.index("p_ch")])
+    np.testing.assert_array_equal(np.asarray(info["x_fine"]), y_bad[names.index("x_pst")])
+    assert float(info["air_kg"]) == 0.0  # no mass metered through a held interval
+    # through the gymnasium API: truncated, not terminated, info["failure"]
     env._state = bad
     obs, r, te, tr, info = env.step(np.array([1.0], np.float32))
     assert tr and not te and info["failure"]
-    assert np.all(np.isfinite(obs)) and np.isfinite(r)
     env.reset(seed=0)
 
 

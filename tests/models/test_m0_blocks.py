@@ -43,10 +43,13 @@ def test_valve_block_rates_are_the_valve_rows(models, case):
 
 
 @given(states_and_duties())
-def test_chamber_block_rates_are_the_chamber_rows_and_the_meters(models, case):
-    """The chamber/piston block rates from the four strokes alone are rows 12..15 of the
-    vector field, whatever the valve currents, velocities and duties; its flows are the
-    metered plant's meter rates."""
+def test_chamber_block_rates_need_only_the_strokes_and_match_the_meters(models, case):
+    """The chamber/piston block rates computed from the four strokes and the chamber states
+    alone equal rows 12..15 of the full vector field, whatever the valve currents, velocities
+    and duties (random ones here): the split scheme's chamber block may ignore them. Its flows
+    are the metered plant's meter rates. Both sides share the model's chamber equations, so this
+    checks the decomposition, not the physics (that is test_peers' independent M0 and
+    test_m0_balances' flow laws)."""
     y, md = case
     m0 = models["m0"]
     f = np.asarray(m0.vector_field(0.0, jnp.asarray(y), jnp.asarray(md)))

@@ -1,5 +1,5 @@
 """The Rosenbrock fast path of `epcjax.solve`: its exact rewrites of the model
-evaluation (`epcjax.solvers._prepare`), the M0 Jacobian structure, derivatives and the fixed-step scheme."""
+evaluation (`Input.held`, `PlantModel.for_fast_loop`), the M0 Jacobian structure, derivatives and the fixed-step scheme."""
 
 from __future__ import annotations
 
@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 import epcjax
-from epcjax.solvers import _prepare as _hotpath
-from epcjax.characteristic import PchipTable
+from epcjax.characteristic import FastPchip, PchipTable
+from epcjax.solvers import _controller, _prepare
 from epcjax.models.base import PlantModel
 
 
@@ -30,11 +30,11 @@ def test_fast_pchip_is_the_table():
 
     def both(F):
         t = PchipTable(table.x_knots, F, scale=1.3)
-        f = _hotpath.FastPchip.of(t)
+        f = FastPchip.of(t)
         slope = lambda c: jax.vmap(jax.grad(c.force))(x)  # noqa: E731
         knots = lambda F, cls: jnp.sum(cls(PchipTable(table.x_knots, F, scale=1.3)).force(x[::50]))  # noqa: E731
         g_table = jax.grad(lambda F: knots(F, lambda t: t))(F)
-        g_fast = jax.grad(lambda F: knots(F, _hotpath.FastPchip.of))(F)
+        g_fast = jax.grad(lambda F: knots(F, FastPchip.of))(F)
         return t.force(x), f.force(x), slope(t), slope(f), g_table, g_fast
 
     a, b, sa, sb, g_table, g_fast = _jit(both)(table.F_knots)
@@ -51,8 +51,8 @@ def test_held_input_is_the_schedule():
     y = jnp.asarray([3e5, 0.0, 0.0])
 
     def both(times):
-        held = jax.vmap(lambda t: _hotpath.hold(sched, t)(t, None, None))(times)
-        flow = jax.vmap(lambda t: jnp.stack([_hotpath.hold(ivf, t)(t, y, m2), ivf(t, y, m2)]))(times)
+        held = jax.vmap(lambda t: sched.held(t)(t, None, None))(times)
+        flow = jax.vmap(lambda t: jnp.stack([ivf.held(t)(t, y, m2), ivf(t, y, m2)]))(times)
         return held, jax.vmap(sched.value_at)(times), flow
 
     held, plain, flow = _jit(both)(times)
@@ -87,7 +87,7 @@ def test_m0_jacobian_structure():
     """The hard-coded M0 pattern contains every nonzero of jacfwd at states across the bands,
     and its colouring is valid (columns of one colour touch disjoint rows)."""
     m0, Y, MD = _m0_states()
-    sp = _hotpath.jacobian_sparsity(m0)
+    sp = m0.jacobian_sparsity()
     _assert_valid_colouring(sp)
     J = _jit(jax.vmap(jax.jacfwd(lambda y, md: m0.vector_field(0.0, y, md))))(jnp.asarray(Y), jnp.asarray(MD))
     outside = np.any(np.asarray(J) != 0, axis=0) & ~sp.pattern
@@ -101,8 +101,8 @@ def test_metered_plant_jacobian_structure(model):
     pattern plus the meter rows, with as many colours as the inner plant (the meter columns are
     zero): the pattern contains every nonzero of jacfwd, the colouring is valid, the coloured
     finite-difference Jacobian equals the dense one, and the meters keep the plant autonomous."""
-    from epcjax.solvers._rosenbrock import _fd_jacobian
-    from epcjax.control.loop import Metered
+    from epcjax.models import Metered
+    from epcjax.solvers._rosenbrock import fd_jacobian as _fd_jacobian
     from epcjax.inputs import DutySchedule
 
     m0, Y, MD = _m0_states(64, seed=1)
@@ -112,12 +112,12 @@ def test_metered_plant_jacobian_structure(model):
     met = Metered(inner)
     n_in = len(inner.state_names)
     Y = np.concatenate([Y, 1e-4 * np.random.default_rng(2).uniform(size=(Y.shape[0], 4))], axis=1)
-    sp = _hotpath.jacobian_sparsity(met)
-    inner_sp = _hotpath.jacobian_sparsity(inner)
+    sp = met.jacobian_sparsity()
+    inner_sp = inner.jacobian_sparsity()
     assert sp.pattern.shape == (n_in + 4, n_in + 4)
     assert sp.n_colors == (inner_sp.n_colors if inner_sp is not None else n_in)
     _assert_valid_colouring(sp)
-    assert _hotpath.time_independent(met, DutySchedule.constant(jnp.zeros(4)))
+    assert _prepare.time_independent(met, DutySchedule.constant(jnp.zeros(4)), 0.0)
 
     def jacs(y, md):
         f = lambda t, z: met.vector_field(t, z, md)  # noqa: E731
@@ -193,7 +193,7 @@ def test_ros34pw2_order_and_dense_output():
     """ROS34PW2 (the W-method, tableau converted from its (alpha, Gamma) form): third order in
     fixed steps on a forced van der Pol oscillator, and its cubic dense output as accurate
     between the steps as the steps themselves (adaptive, against an rtol 1e-12 Rodas5P run)."""
-    from epcjax.solvers import _rosenbrock as R
+    from epcjax.solvers import _fused as R
 
     z0, ts = jnp.asarray([2.0, 0.0]), jnp.linspace(0.0, 1.0, 41)
     kw = dict(pcoeff=0.0, icoeff=1.0, max_steps=200_000)
@@ -201,12 +201,12 @@ def test_ros34pw2_order_and_dense_output():
     errs = []
     for n in (10, 20, 40, 80):
         r = R.integrate(_vdp_rhs, z0, 0.0, 1.0, ts[-1:], None, rtol=1.0, atol=1.0, dt0=1.0, fixed_steps=n,
-                        tableau=R.TABLEAUS["ros34pw2"], **kw)  # fmt: skip
+                        solver=epcjax.ROS34PW2(), **kw)  # fmt: skip
         errs.append(float(jnp.max(jnp.abs(r.z_final - ref.z_final))))
     order = np.log2(np.asarray(errs[:-1]) / np.asarray(errs[1:]))
     assert np.all((order > 2.7) & (order < 3.3)), order
     for tol in (1e-5, 1e-8):
-        r = R.integrate(_vdp_rhs, z0, 0.0, 1.0, ts, None, rtol=tol, atol=tol, dt0=1e-5, tableau=R.TABLEAUS["ros34pw2"], **kw)
+        r = R.integrate(_vdp_rhs, z0, 0.0, 1.0, ts, None, rtol=tol, atol=tol, dt0=1e-5, solver=epcjax.ROS34PW2(), **kw)
         assert int(r.result) == R.SUCCESS
         err_grid = float(jnp.max(jnp.abs(r.ys - ref.ys)))
         assert err_grid < 3.0 * float(jnp.max(jnp.abs(r.z_final - ref.z_final))) + 10 * tol
@@ -215,7 +215,7 @@ def test_ros34pw2_order_and_dense_output():
 
 def _vdp_mu_loss(mu, kind, checkpoints):
     """sum of x over an output grid of a forced van der Pol run (Rodas5P, rtol 1e-10, ~170 steps)."""
-    from epcjax.solvers import _rosenbrock as R
+    from epcjax.solvers import _fused as R
 
     def rhs(t_start, t_stop):
         return lambda t, z: jnp.stack([z[1], mu * (1.0 - z[0] ** 2) * z[1] - z[0] + jnp.sin(t)])
@@ -229,7 +229,7 @@ def test_reverse_replays_the_steps():
     """Reverse mode equals forward mode to rounding when the backward pass recomputes the steps
     from 16 checkpoints (online treeverse; with every step kept, the default, nothing is
     recomputed: test_derivatives_forward_and_reverse). The recomputed steps are compiled differently from the forward pass (last-bit differences);
-    without the quantised step sizes of `epcjax.solvers._rosenbrock._quantise` the replay took other steps
+    without the quantised step sizes of `epcjax.solvers.StepControl.step_bits` (`_controller.quantise`) the replay took other steps
     and this gradient was off by ~1e-5 (M0 clutching: up to 23 %; docs/performance.md)."""
     g_fwd = float(jax.jit(jax.jacfwd(lambda m: _vdp_mu_loss(m, "lax", None)))(5.0))
     g_rev = float(jax.jit(jax.grad(lambda m: _vdp_mu_loss(m, "checkpointed", 16)))(5.0))
@@ -240,9 +240,9 @@ def test_vmapped_reverse_mode_with_lanes_finishing_apart():
     """A vmapped reverse-mode gradient through lanes that need different step counts equals the
     sum of the lanes' own gradients. Under vmap a finished lane keeps running the loop body (its
     result discarded); with a zero step there, the select's zero cotangent met infinite
-    intermediates and the shared parameter's gradient was NaN (2026-12-18; `_rosenbrock.integrate`
-    now gives such a lane a finite trial step)."""
-    from epcjax.solvers import _rosenbrock as R
+    intermediates and the shared parameter's gradient was NaN (the fused loop now gives such a
+    lane a finite trial step)."""
+    from epcjax.solvers import _fused as R
 
     def loss(mu, amp):
         def rhs(t_start, t_stop):
@@ -264,14 +264,15 @@ def test_vmapped_reverse_mode_with_lanes_finishing_apart():
 
 def test_quantised_step_sizes():
     """`_quantise` rounds down to H_BITS significant bits, idempotent and within 2^(1-H_BITS)."""
-    from epcjax.solvers import _rosenbrock as R
+    from epcjax.solvers import _fused as R
 
     h = jnp.asarray(np.random.default_rng(0).uniform(1e-9, 1e-2, 1000))
-    q = R._quantise(h)
-    assert np.all(q <= h) and np.all(q > h * (1 - 2.0 ** (1 - R.H_BITS)))
-    assert np.array_equal(np.asarray(R._quantise(q)), np.asarray(q))
+    H_BITS = epcjax.solvers.StepControl().step_bits
+    q = _controller.quantise(h, H_BITS)
+    assert np.all(q <= h) and np.all(q > h * (1 - 2.0 ** (1 - H_BITS)))
+    assert np.array_equal(np.asarray(_controller.quantise(q, H_BITS)), np.asarray(q))
     m, _ = np.frexp(np.asarray(q))
-    assert np.all(m * 2**R.H_BITS == np.floor(m * 2**R.H_BITS))
+    assert np.all(m * 2**H_BITS == np.floor(m * 2**H_BITS))
 
 
 def test_bad_checkpoints_rejected():
@@ -305,7 +306,7 @@ def test_bad_fixed_steps_rejected():
         epcjax.SolverConfig(solver="kvaerno5", fixed_steps=4)
     with pytest.raises(ValueError, match="fixed_steps"):
         epcjax.SolverConfig(solver="rodas5p", fixed_steps=-1)
-    # M0: fixed Rosenbrock steps diverge on its valve contacts (epcjax.solvers._prepare.FIXED_STEP_UNSAFE)
+    # M0: fixed Rosenbrock steps diverge on its valve contacts (M0.fixed_steps_safe is False)
     setup = epcjax.get_scenario("clutching").setup("m0")
     with pytest.raises(ValueError, match="fixed_steps=4 is not supported for M0"):
         epcjax.solve(epcjax.make_model("m0"), setup.inputs, setup.y0, 0.005, n_save=2,

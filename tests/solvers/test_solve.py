@@ -34,9 +34,16 @@ def test_bad_initial_state_rejected(models, y0, msg):
         epcjax.solve(models["m1"], epcjax.DutySchedule.constant([0, 0, 0, 0]), jnp.asarray(y0), 0.01)
 
 
-@pytest.mark.parametrize("kw", [dict(rtol=0.0), dict(atol=-1.0), dict(solver="euler-ish"), dict(root_finder="x")])
-def test_bad_solver_config_rejected(kw):
-    with pytest.raises(ValueError):
+@pytest.mark.parametrize("kw,msg", [
+    (dict(rtol=0.0), r"SolverConfig\.rtol must be > 0, got 0\.0"),
+    (dict(atol=-1.0), r"SolverConfig\.atol must be > 0, got -1\.0"),
+    (dict(solver="euler-ish"), r"solver must be one of .*'rodas5p'.*got 'euler-ish'"),
+    (dict(root_finder="x"), r"root_finder must be one of .*'newton'.*got 'x'"),
+])  # fmt: skip
+def test_bad_solver_config_rejected_naming_the_field(kw, msg):
+    """Each bad field is refused with its own message (caught: a check on the wrong field, e.g.
+    rtol's message for atol, or a bare ValueError from elsewhere)."""
+    with pytest.raises(ValueError, match=msg):
         epcjax.SolverConfig(**kw)
 
 

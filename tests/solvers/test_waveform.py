@@ -168,7 +168,7 @@ def test_reverse_mode_gradient_matches_finite_differences(intervals, split_fn):
     step counts: reverse mode (the checkpointed loops, the default adjoint; compiled with XLA's
     backend optimisation off, it is mostly compilation) against central finite differences of
     the forward solve, and finite (the NaN case of vmapped reverse mode, test_fastpath.py)."""
-    from envs._jit import jit
+    from envs.jit import jit
 
     y0, on, t_off = (jnp.asarray(a) for a in intervals[1])
     cfg = _cfg(1e-6)

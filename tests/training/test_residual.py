@@ -149,7 +149,9 @@ def test_causal_correction_ignores_the_future_reference(env):
         R.make(core, params, res.mlp, preview_keep=core.n_preview + 1)
 
 
-def test_residual_bptt_run_and_checkpoint(env, tmp_path):
+def test_residual_bptt_run_moves_the_weights_and_checkpoints(env, tmp_path):
+    """A 12-iteration residual BPTT run on M2 (SMC3 base): no NaN gradient, the correction's
+    weights leave zero, and the checkpoint rebuilds the trained policy bit for bit."""
     from training import residual as R
     from training.apg import train_apg
     from training.policy import load
@@ -158,7 +160,12 @@ def test_residual_bptt_run_and_checkpoint(env, tmp_path):
                   eval_episodes=4, progress=False, env_kwargs=dict(action="sigma", integrator="rk4"), residual="SMC3",
                   residual_mode="reference", residual_scale=0.3, w_residual=0.05, fast_compile=True)  # fmt: skip
     assert r["skipped_updates"] == 0  # no NaN gradient
-    # the updates moved the correction away from its exact zero start
+    # the updates moved the correction away from its exact zero start (finite gradients reach
+    # the residual's weights). This run does NOT show training: its SMC3 base already tracks the
+    # evaluation references (eval return -1.4e-15 at the start), and over 12 iterations the
+    # evaluation return went -1.4e-15 -> -0.049 -> -1.4e-15 and the window loss stayed noise
+    # (3e-17 .. 0.07), so no "objective improved" assertion can be honest here; the improvement
+    # of a short BPTT run is tested on the plain policy in test_training.py.
     assert float(jnp.abs(r["policy"].mlp.weights[-1]).max()) > 0
     mlp, meta = load(tmp_path / "checkpoint")
     assert meta["residual"] == "SMC3" and meta["residual_mode"] == "reference" and meta["residual_scale"] == 0.3

@@ -1,6 +1,6 @@
-"""``jit``: `jax.jit` with the CPU compiler options of `epcjax.solve` (XLA's elemental emitters
-instead of the fusion emitters: about half the compile time of the env step on the 2-core
-machine, the same run time; measured in docs/rl.md). Compile time dominates short runs here."""
+"""``jit``: `jax.jit` with the CPU compiler options of the solver layer (XLA's elemental emitters
+instead of the fusion emitters: about half the compile time of the env step at the same run
+time, docs/rl.md). Compile time dominates short runs."""
 
 from __future__ import annotations
 
@@ -11,8 +11,7 @@ from epcjax.solvers import CPU_COMPILER_OPTIONS as CPU_OPTIONS  # one table for 
 
 # XLA's backend (LLVM) optimisation off: a shorter compile at slower steps, for short runs whose
 # time is mostly compilation (``fast_compile=True`` of `training.apg.train_apg`,
-# `training.ppo.train_ppo`, the tests). Measured on the shared 2-core CPU (docs/rl.md): the
-# residual BPTT test run's update compiled in 15 and 18 s with it, 28 s without.
+# `training.ppo.train_ppo`, the tests; docs/rl.md has the figures).
 FAST_COMPILE_OPTIONS = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 
 

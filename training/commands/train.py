@@ -4,6 +4,22 @@ from __future__ import annotations
 
 import argparse
 
+from epcjax.cli import float_in, int_at_least, nonnegative_float, positive_float, unit_fraction
+
+
+def model_of(env: str) -> str:
+    """The plant of an env id: ``epcjax/ClutchM1-v0`` -> ``"m1"`` (case-insensitive)."""
+    low = env.lower()
+    return low.split("clutch")[-1][:2] if "clutch" in low else low
+
+
+def env_id(text: str) -> str:
+    """An argparse ``type=``: an env id of one of the three clutch plants."""
+    if model_of(text) not in ("m0", "m1", "m2"):
+        raise argparse.ArgumentTypeError(
+            f"must be epcjax/ClutchM0-v0, epcjax/ClutchM1-v0 or epcjax/ClutchM2-v0, got {text!r}")
+    return text
+
 
 def register(sub) -> None:
     p = sub.add_parser(
@@ -12,36 +28,38 @@ def register(sub) -> None:
         description="Writes OUT/log.csv, OUT/checkpoint/ (last policy), OUT/best/ (best evaluation), "
         "OUT/train.json and OUT/learning_curve.png. Needs the 'rl' extra for --algo ppo.",
     )
-    p.add_argument("--env", default="epcjax/ClutchM1-v0",
+    p.add_argument("--env", type=env_id, default="epcjax/ClutchM1-v0",
                    help="env id: epcjax/ClutchM1-v0 (default), epcjax/ClutchM2-v0, epcjax/ClutchM0-v0 (slow)")  # fmt: skip
     p.add_argument("--algo", choices=("ppo", "apg"), default="ppo", help="ppo (rejax) or apg (BPTT, M2/M1)")
-    p.add_argument("--steps", type=int, default=1_000_000, help="PPO: total env steps (default 1e6)")
-    p.add_argument("--iterations", type=int, default=300, help="APG: optimiser steps (default 300)")
-    p.add_argument("--num-envs", type=int, default=32, help="parallel envs (PPO) / batch (APG) (default 32)")
-    p.add_argument("--horizon", type=int, default=50, help="APG: BPTT window in 5 ms steps (default 50)")
-    p.add_argument("--lr", type=float, default=None, help="learning rate (default 3e-4 PPO, 1e-3 APG)")
-    p.add_argument("--randomize", type=float, default=0.0,
+    p.add_argument("--steps", type=int_at_least(1), default=1_000_000, help="PPO: total env steps (default 1e6)")
+    p.add_argument("--iterations", type=int_at_least(1), default=300, help="APG: optimiser steps (default 300)")
+    p.add_argument("--num-envs", type=int_at_least(1), default=32,
+                   help="parallel envs (PPO) / batch (APG) (default 32)")  # fmt: skip
+    p.add_argument("--horizon", type=int_at_least(1), default=50, help="APG: BPTT window in 5 ms steps (default 50)")
+    p.add_argument("--lr", type=positive_float, default=None, help="learning rate (default 3e-4 PPO, 1e-3 APG)")
+    p.add_argument("--randomize", type=unit_fraction, default=0.0,
                    help="domain randomisation in [0, 1] of V_d, the clutch characteristic scale, friction, IC2 (default 0)")
-    p.add_argument("--noise", type=float, default=0.0, help="sensor noise factor on Table 2.7 (default 0)")
+    p.add_argument("--noise", type=nonnegative_float, default=0.0, help="sensor noise factor on Table 2.7 (default 0)")
     p.add_argument("--residual", default=None, metavar="SMC",
                    help="APG: train a correction on top of this Table 5.1 SMC tuning (e.g. SMC3) instead of a policy "
                    "from scratch (training.residual)")
-    p.add_argument("--residual-scale", type=float, default=0.5,
+    p.add_argument("--residual-scale", type=float_in(0.0, 2.0, lo_open=True), default=0.5,
                    help="APG --residual: largest correction, in action units (default 0.5)")
     p.add_argument("--residual-mode", choices=("action", "reference", "gain", "gain-gate"), default="action",
                    help="APG --residual: add the correction to the SMC's action or to the reference it tracks, scale "
                         "the reference (gain), or scale it and gate the SMC's action (gain-gate)")
-    p.add_argument("--w-act-smooth", type=float, default=0.0,
+    p.add_argument("--w-act-smooth", type=nonnegative_float, default=0.0,
                    help="APG: cost weight of a smooth count of intervals with a nonzero command, a^2/(a^2+eps^2) (default 0)")
-    p.add_argument("--w-band", type=float, default=0.0,
+    p.add_argument("--w-band", type=nonnegative_float, default=0.0,
                    help="APG: weight of max(|e| - 4 %%, 0)^2 per step once the reference has not jumped for 0.3 s "
                         "(the Section 5.6 +/-5 %% band; default 0)")
-    p.add_argument("--act-eps", type=float, default=0.01, help="APG --w-act-smooth: its eps in action units (default 0.01)")
-    p.add_argument("--w-residual", type=float, default=0.0,
+    p.add_argument("--act-eps", type=positive_float, default=0.01,
+                   help="APG --w-act-smooth: its eps in action units (default 0.01)")  # fmt: skip
+    p.add_argument("--w-residual", type=nonnegative_float, default=0.0,
                    help="APG --residual: cost weight of the squared correction per step (default 0)")
     p.add_argument("--residual-causal", action="store_true",
                    help="APG --residual: hide the future reference (preview) from the correction")
-    p.add_argument("--residual-preview-keep", type=int, default=None, metavar="K",
+    p.add_argument("--residual-preview-keep", type=int_at_least(1), default=None, metavar="K",
                    help="APG --residual: the correction sees only the first K reference preview samples")
     p.add_argument("--fast-compile", action="store_true",
                    help="compile with XLA's backend optimisation off: a shorter compile, slower steps (short runs)")
@@ -52,34 +70,34 @@ def register(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Check the arguments and the output folder, then train (the run writes OUT as it goes)."""
     import json
-    from pathlib import Path
 
-    out = Path(args.out)
-    model = args.env.lower().split("clutch")[-1][:2] if "clutch" in args.env.lower() else args.env.lower()
-    if model not in ("m0", "m1", "m2"):
-        raise SystemExit(f"--env must be epcjax/ClutchM0-v0, epcjax/ClutchM1-v0 or epcjax/ClutchM2-v0, got {args.env!r}")
+    from epcjax.cli import UsageError, check_output_dir, user_input
+
+    from . import require_rl
+
+    model = model_of(args.env)
     if args.residual is not None and args.algo != "apg":
-        raise SystemExit("--residual trains with --algo apg")
+        raise UsageError("--residual trains with --algo apg")
+    if args.algo == "apg" and model == "m0":
+        raise UsageError("--algo apg trains on the smooth plants M2 or M1 (M0's on/off valves have no useful gradient)")
     if args.algo == "ppo":
-        try:
-            from training.ppo import train_ppo
-        except ImportError as err:
-            raise SystemExit(f"PPO needs the 'rl' extra (pip install -e '.[rl]'): {err}") from None
-        from training.ppo import train_config
+        require_rl("--algo ppo")
+    out = check_output_dir(args.out)
+    if args.algo == "ppo":
+        from training.ppo import train_config, train_ppo
 
         kw = {} if args.lr is None else {"learning_rate": args.lr}
-        env_kw = dict(train_config(model), randomize=args.randomize, noise=args.noise)
+        with user_input():
+            env_kw = dict(train_config(model), randomize=args.randomize, noise=args.noise)
         res = train_ppo(args.env, out_dir=out, total_timesteps=args.steps, seed=args.seed, num_envs=args.num_envs,
                         progress=not args.no_progress, env_kwargs=env_kw, fast_compile=args.fast_compile, **kw)  # fmt: skip
     else:
-        from training.apg import train_apg
+        from training.apg import env_config, train_apg
 
-        if model == "m0":
-            raise SystemExit("--algo apg trains on the smooth plants M2 or M1 (M0's on/off valves have no useful gradient)")
-        from training.apg import env_config
-
-        env_kw = dict(env_config(model), randomize=args.randomize, noise=args.noise)
+        with user_input():
+            env_kw = dict(env_config(model), randomize=args.randomize, noise=args.noise)
         res = train_apg(model, out_dir=out, env_kwargs=env_kw, iterations=args.iterations, batch=args.num_envs, horizon=args.horizon,
                         lr=1e-3 if args.lr is None else args.lr, seed=args.seed, progress=not args.no_progress,
                         residual=args.residual, residual_scale=args.residual_scale,

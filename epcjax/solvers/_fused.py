@@ -1,0 +1,225 @@
+"""The fused fast loop: a whole adaptive Rosenbrock solve in one `equinox.internal.while_loop`.
+
+Why not `diffrax.diffeqsolve` for the default solve: on the CPU the cost of a solve is per step,
+and diffrax's general-purpose loop spends tens of microseconds of bookkeeping per step, as much
+as a Rosenbrock step of M0 itself. This loop does only what the plants need: PID step-size
+control with the factor limited and no growth after a rejection (Hairer's rule: removes the
+reject/accept ping-pong at the valve impacts), steps that land exactly on the input's switching
+instants (every stage of a step sees the input of that step), at most `StepControl.save_window`
+output times per step written in one scatter, quantised step sizes for a bit-exact replay in
+reverse mode. The step itself (stages, error estimate, dense output) is the solver object's
+`AbstractRosenbrock.rosenbrock_step`, the same code `diffeqsolve` runs.
+
+``kind="lax"`` serves forward-mode AD (jvp/jacfwd), ``kind="checkpointed"`` reverse mode (like
+diffrax's `RecursiveCheckpointAdjoint`); both vmap.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import equinox as eqx
+import equinox.internal as eqxi
+import jax
+import jax.numpy as jnp
+
+from ._results import RESULTS, result_code
+from ._controller import QuantisedPIDController, StepControl
+from ._rosenbrock import AbstractRosenbrock, Rodas5P, Sparsity, dense_value
+
+SUCCESS = int(result_code(RESULTS.successful))
+MAX_STEPS = int(result_code(RESULTS.max_steps_reached))
+DT_MIN = int(result_code(RESULTS.dt_min_reached))
+NONFINITE_STATE = int(result_code(RESULTS.nonfinite_state))
+
+
+class Result(NamedTuple):
+    ys: jax.Array  # (n_t, n) on ts (inf where not reached)
+    z_final: jax.Array
+    t_final: jax.Array
+    num_steps: jax.Array
+    num_accepted: jax.Array
+    num_rejected: jax.Array
+    result: jax.Array  # integer code of a `RESULTS` item
+
+
+class _State(NamedTuple):
+    t: jax.Array
+    z: jax.Array
+    h: jax.Array
+    prev_inv_err: jax.Array
+    prev_rejected: jax.Array
+    save_index: jax.Array
+    ys: jax.Array
+    num_steps: jax.Array
+    num_accepted: jax.Array
+    num_rejected: jax.Array
+    result: jax.Array
+
+
+def integrate(
+    step_rhs: Callable,
+    z0,
+    t0,
+    t1,
+    ts,
+    jumps,
+    *,
+    rtol,
+    atol,
+    dt0,
+    pcoeff,
+    icoeff,
+    max_steps: int,
+    kind: str = "lax",
+    solver: AbstractRosenbrock | None = None,
+    control: StepControl | None = None,
+    autonomous: bool = False,
+    fixed_steps: int = 0,
+    sparsity: Sparsity | None = None,
+    checkpoints: int | None = None,
+) -> Result:
+    """Integrate dz/dt = f(t, z) from ``t0`` to ``t1``, saving on ``ts`` (non-decreasing, inside
+    [t0, t1]).
+
+    Args:
+        step_rhs: ``step_rhs(t_start, t_stop) -> f(t, z)``: the vector field for one step that
+            starts at ``t_start``; stage times are clamped to ``[t_start, t_stop]``, where
+            ``t_stop`` lies before the next switching instant.
+        jumps: switching instants (sorted, may lie outside [t0, t1]) or ``None``.
+        rtol, atol: mixed error test on the RMS norm of ``err / (atol + rtol max(|z|, |z_new|))``.
+        max_steps: step budget (accepted + rejected), as diffrax's.
+        kind: ``"lax"`` (forward-mode AD) or ``"checkpointed"`` (reverse-mode AD).
+        autonomous: f does not depend on t within a step (skip df/dt).
+        solver: the Rosenbrock method (default `Rodas5P`); control: `StepControl` settings.
+        sparsity: a `Sparsity` of df/dz (fewer evaluations for the Jacobian), or ``None``.
+        checkpoints: ``kind="checkpointed"`` only: step states kept for the backward pass;
+            ``None``: all ``max_steps`` (nothing is recomputed; memory ``max_steps`` carries,
+            allocated only under reverse-mode AD), else at most this many (the backward pass
+            recomputes steps from them; `quantise` keeps the replay on the forward steps).
+        fixed_steps: ``N > 0``: exactly N equal steps, no error control and no landing on
+            switching instants (each step holds the input of its start); for short intervals
+            with a constant input (the 5 ms control steps of a sampled-data loop).
+    """
+    solver = Rodas5P() if solver is None else solver
+    control = StepControl() if control is None else control
+    SAVE_WINDOW = control.save_window
+    dtype = jnp.result_type(z0, float)
+    z0 = jnp.asarray(z0, dtype)
+    n = z0.shape[0]
+    t0 = jnp.asarray(t0, dtype)
+    t1 = jnp.asarray(t1, dtype)
+    ts = jnp.asarray(ts, dtype)
+    nts = ts.shape[0]
+    jumps = None if jumps is None or jumps.shape[-1] == 0 else jnp.asarray(jumps, dtype)
+    k_err = solver.error_order(None)
+    ctrl = QuantisedPIDController(rtol=rtol, atol=atol, pcoeff=pcoeff, icoeff=icoeff, jump_ts=jumps, control=control)
+
+    fixed = fixed_steps > 0
+    h_fixed = (t1 - t0) / max(fixed_steps, 1)
+
+    def body(st: _State) -> _State:
+        t, z = st.t, st.z
+        if fixed:
+            t_new = jnp.where(st.num_steps + 1 >= fixed_steps, t1, t0 + (st.num_steps + 1) * h_fixed)
+            h = t_new - t
+            t_stop = t_new
+        else:
+            nxt = ctrl.next_jump(t)
+            # no step covers more than SAVE_WINDOW output times
+            cap = jnp.where(st.save_index + SAVE_WINDOW - 1 < nts, ts[jnp.minimum(st.save_index + SAVE_WINDOW - 1, nts - 1)], jnp.inf)
+            cap = jnp.where(cap > t, cap, jnp.inf)
+            t_end = jnp.minimum(t1, nxt)
+            t_new, lands = ctrl.land(t, st.h, t_end)
+            capped = (t_new > cap) & ~(lands & (nxt <= t1) & (t_end <= cap))
+            t_new = jnp.where(capped, cap, t_new)
+            lands = lands & ~capped
+            # A lane that is done (t1 reached, failed or out of steps) still runs the body under
+            # vmap (its result is discarded by the batched while loop's select), with t_new = t:
+            # h = 0 would make W, the stage couplings C/h and the dense output infinite, and in
+            # reverse mode the select's zero cotangent times those infinities is NaN, poisoning
+            # the gradient of every lane that shares a parameter (a vmapped jax.grad of
+            # two M0 solves whose lanes finished at different iterations).
+            # A done lane takes a small trial step instead (at most dt0: its stages stay near z),
+            # discarded like before; a live lane's step is unchanged.
+            live = (t < t1) & (st.result == SUCCESS) & (st.num_steps < max_steps)
+            h = jnp.where(live, t_new - t, jnp.minimum(st.h, dt0))
+            t_stop = jnp.where(lands & (nxt <= t1), jnp.nextafter(t_end, -jnp.inf), t_new)
+            t_stop = jnp.maximum(t_stop, t)
+        f = step_rhs(t, t_stop)
+        z_new, err, D = solver.rosenbrock_step(f, t, z, h, t_stop, autonomous=autonomous, sparsity=sparsity)
+        accept, finite, h_next, inv_err = ctrl.decide(h, z, z_new, err, st.prev_inv_err, st.prev_rejected, k_err,
+                                                      force_accept=fixed, ok=st.result == SUCCESS)  # fmt: skip
+
+        ys = st.ys
+        if not fixed:
+            # one scatter of the (up to SAVE_WINDOW) valid rows; the others go to a spare last row
+            # that is dropped at the end, so that every output row is written once (the
+            # checkpointed loop's reverse pass needs that; an out-of-bounds "drop" does not work
+            # there: equinox reads the cotangent back with a clamped index). Measured 85 -> 41 us
+            # per M0 step against eight predicated single-row writes, whose selects copied the
+            # whole buffer on every write.
+            ks = st.save_index + jnp.arange(SAVE_WINDOW, dtype=st.save_index.dtype)
+            kk = jnp.minimum(ks, nts - 1)
+            valid = accept & (ks < nts) & (ts[kk] <= t_new)
+            th = jnp.clip((ts[kk] - t) / h, 0.0, 1.0)[:, None]
+            vals = dense_value(th, z, z_new, D)
+            ys = ys.at[jnp.where(valid, ks, nts)].set(vals)
+            n_saved = jnp.sum(valid, dtype=st.save_index.dtype)
+        if fixed:  # fixed steps are not capped: save with a loop
+            def save_cond(ss):
+                k, _ = ss
+                return accept & (k < nts) & (ts[jnp.minimum(k, nts - 1)] <= t_new)
+
+            def save_body(ss):
+                k, ys = ss
+                th = jnp.clip((ts[k] - t) / h, 0.0, 1.0)
+                val = dense_value(th, z, z_new, D)
+                return k + 1, ys.at[k].set(val)
+
+            save_index, ys = eqxi.while_loop(save_cond, save_body, (st.save_index, ys), max_steps=nts,
+                                             buffers=lambda ss: ss[1], kind=kind, checkpoints=nts)  # fmt: skip
+        else:
+            save_index = st.save_index + n_saved
+
+        tiny = ctrl.is_tiny(h_next, t)
+        if fixed:
+            h_next = h_fixed
+            result = jnp.where(finite, st.result, NONFINITE_STATE)
+        else:
+            result = jnp.where(~accept & tiny, DT_MIN, st.result)
+        return _State(
+            t=jnp.where(accept, t_new, t),
+            z=jnp.where(accept, z_new, z),
+            h=h_next,
+            prev_inv_err=jnp.where(accept, inv_err, st.prev_inv_err),
+            prev_rejected=~accept,
+            save_index=save_index,
+            ys=ys,
+            num_steps=st.num_steps + 1,
+            num_accepted=st.num_accepted + accept.astype(st.num_accepted.dtype),
+            num_rejected=st.num_rejected + (~accept).astype(st.num_rejected.dtype),
+            result=result,
+        )
+
+    if fixed:
+        max_steps = fixed_steps
+
+    def cond(st: _State):
+        return (st.t < t1) & (st.result == SUCCESS) & (st.num_steps < max_steps)
+
+    zero = jnp.asarray(0, jnp.int32)
+    init = _State(
+        t=t0, z=z0, h=jnp.asarray(h_fixed if fixed else dt0, dtype), prev_inv_err=jnp.asarray(1.0, dtype),
+        prev_rejected=jnp.asarray(False), save_index=zero,
+        ys=jnp.full((nts + (0 if fixed else 1), n), jnp.inf, dtype),
+        num_steps=zero, num_accepted=zero, num_rejected=zero, result=jnp.asarray(SUCCESS, jnp.int32),
+    )  # fmt: skip
+    # every step kept (checkpoints == max_steps) is equinox's special case without recomputation
+    # and without the treeverse bookkeeping: M0 clutching's reverse gradient 0.80 s against
+    # 2.00 s with equinox's default sqrt(2 max_steps) checkpoints (ros34pw2; bench/gradients.py)
+    ck = max_steps if checkpoints is None else min(int(checkpoints), max_steps)
+    final = eqxi.while_loop(cond, body, init, max_steps=max_steps, buffers=lambda st: st.ys, kind=kind,
+                            **({"checkpoints": ck} if kind == "checkpointed" else {}))  # fmt: skip
+    result = jnp.where(final.t >= t1, SUCCESS, jnp.where(final.result != SUCCESS, final.result, MAX_STEPS))
+    return Result(final.ys[:nts], final.z, final.t, final.num_steps, final.num_accepted, final.num_rejected, result)
