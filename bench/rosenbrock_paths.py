@@ -2,10 +2,12 @@
 
     python bench/rosenbrock_paths.py [--rounds 5] [--t1 0.3]
 
-Both paths run the same solver object and the same step-size controller, so they take the same
-steps (checked: the step counts must agree); the ratio of wall times is the cost of diffrax's
-general-purpose loop per step. Timed round-robin in one process (medians over ``--rounds``),
-after one compile-and-run call each. Writes bench/results/rosenbrock_paths.{json,md}.
+Both paths run the same solver object and the same step-size controller. Checked first: with the
+fused loop's save-window cap lifted (``StepControl(save_window=64)``) they take the same steps and
+agree to round-off. Timed: the default configurations (the fused loop with its default window of
+8 output times per step, which caps a few steps), per step, round-robin in one process (medians
+over ``--rounds``, after one compile-and-run call each); the ratio is the cost of diffrax's
+general-purpose loop per step. Writes bench/results/rosenbrock_paths.{json,md}.
 """
 
 from __future__ import annotations
@@ -30,9 +32,13 @@ def main(argv=None) -> None:
     rows = []
     for name in ("m2", "m1", "m0"):
         m = epcjax.make_model(name)
-        fused_cfg = epcjax.SolverConfig(step_control=wide)
-        diffrax_cfg = epcjax.SolverConfig(step_control=wide, adjoint="direct")
-        runs = {"fused": fused_cfg, "diffeqsolve": diffrax_cfg}
+        same = {k: epcjax.simulate(m, "clutching", t1=args.t1, n_save=41, config=cfg) for k, cfg in
+                (("fused", epcjax.SolverConfig(step_control=wide)),
+                 ("diffeqsolve", epcjax.SolverConfig(step_control=wide, adjoint="direct")))}  # fmt: skip
+        if int(same["fused"].num_steps) != int(same["diffeqsolve"].num_steps):
+            raise RuntimeError(f"{name}: the two paths took different steps")
+        diff = float(np.max(np.abs(np.asarray(same["fused"].y - same["diffeqsolve"].y) / m.state_scale)))
+        runs = {"fused": epcjax.SolverConfig(), "diffeqsolve": epcjax.SolverConfig(adjoint="direct")}
 
         def run(cfg):
             tr = epcjax.simulate(m, "clutching", t1=args.t1, n_save=41, config=cfg)
@@ -51,22 +57,23 @@ def main(argv=None) -> None:
                 run(cfg)
                 walls[k].append(time.perf_counter() - t)
         steps = {k: int(out[k].num_steps) for k in runs}
-        if steps["fused"] != steps["diffeqsolve"]:
-            raise RuntimeError(f"{name}: the two paths took different steps {steps}")
         med = {k: statistics.median(v) for k, v in walls.items()}
-        diff = float(np.max(np.abs(np.asarray(out["fused"].y - out["diffeqsolve"].y) / m.state_scale)))
-        rows.append(dict(model=name, steps=steps["fused"], fused_s=med["fused"], diffeqsolve_s=med["diffeqsolve"],
-                         fused_us_per_step=1e6 * med["fused"] / steps["fused"],
-                         diffeqsolve_us_per_step=1e6 * med["diffeqsolve"] / steps["fused"],
-                         ratio=med["diffeqsolve"] / med["fused"], first_call_s=first, max_scaled_difference=diff))
+        us = {k: 1e6 * med[k] / steps[k] for k in runs}
+        rows.append(dict(model=name, steps=int(same["fused"].num_steps), timed_steps=steps, fused_s=med["fused"],
+                         diffeqsolve_s=med["diffeqsolve"], fused_us_per_step=us["fused"],
+                         diffeqsolve_us_per_step=us["diffeqsolve"], ratio=us["diffeqsolve"] / us["fused"],
+                         first_call_s=first, max_scaled_difference=diff))
     lines = ["# Rodas5P: diffeqsolve against the fused loop (bench/rosenbrock_paths.py)", "",
              f"Clutching to t1 = {args.t1} s, rtol = atol = 1e-6, the same solver object and controller on both "
-             f"paths (same steps); medians of {args.rounds} round-robin runs.", "",
-             "| model | steps | fused [us/step] | diffeqsolve [us/step] | diffeqsolve / fused | max scaled difference |",
-             "|---|---|---|---|---|---|"]  # fmt: skip
+             f"paths. Same steps with the save-window cap lifted (the step count and the max scaled difference "
+             f"below); timed with the default configurations, per step, medians of {args.rounds} round-robin runs.", "",
+             "| model | same steps | max scaled difference | fused [us/step] (steps) | diffeqsolve [us/step] (steps) "
+             "| diffeqsolve / fused per step |", "|---|---|---|---|---|---|"]  # fmt: skip
     for r in rows:
-        lines.append(f"| {r['model'].upper()} | {r['steps']} | {r['fused_us_per_step']:.1f} | "
-                     f"{r['diffeqsolve_us_per_step']:.1f} | {r['ratio']:.2f} | {r['max_scaled_difference']:.1e} |")
+        ts = r["timed_steps"]
+        lines.append(f"| {r['model'].upper()} | {r['steps']} | {r['max_scaled_difference']:.1e} | "
+                     f"{r['fused_us_per_step']:.1f} ({ts['fused']}) | {r['diffeqsolve_us_per_step']:.1f} "
+                     f"({ts['diffeqsolve']}) | {r['ratio']:.2f} |")
     write("rosenbrock_paths", dict(machine=machine(), rounds=args.rounds, t1=args.t1, rows=rows), "\n".join(lines) + "\n")
 
 

@@ -234,11 +234,11 @@ def summary(runs: list[dict]) -> str:
         L.append("")
     if rp:
         L += ["## Rodas5P in diffeqsolve against the fused loop (`rosenbrock_paths.json`)", "",
-              "| model | steps (both paths) | fused [us/step] | diffeqsolve [us/step] | ratio | max scaled difference |",
+              "| model | same steps | max scaled difference | fused [us/step] | diffeqsolve [us/step] | diffeqsolve / fused |",
               "|---|---|---|---|---|---|"]  # fmt: skip
         for r in rp["rows"]:
-            L.append(f"| {r['model'].upper()} | {r['steps']} | {r['fused_us_per_step']:.1f} | {r['diffeqsolve_us_per_step']:.1f} | "
-                     f"{r['ratio']:.2f} | {r['max_scaled_difference']:.1e} |")
+            L.append(f"| {r['model'].upper()} | {r['steps']} | {r['max_scaled_difference']:.1e} | {r['fused_us_per_step']:.1f} | "
+                     f"{r['diffeqsolve_us_per_step']:.1f} | {r['ratio']:.2f} |")
         L.append("")
     if rg:
         L += [f"## This version against {rg['base']}, side by side (`regression.json`)", "",

@@ -108,8 +108,15 @@ def test_x_pst_ranking_of_fig_4_2_against_the_thesis(worker):
     them), against the thesis' order `THESIS_ORDER`. A_pst and V_d are the top two, as in the
     thesis, and Kendall's tau (computed here by scipy) is >= 11/15 = 0.73: at most two of the 15
     pairs discordant (today exactly two: T_amb/p_amb and k_pst/m_pst swapped).
-    Caught: `ranking` sorting ascending (tau -0.73), lambda left out of (4.40) (V_d first, A_pst
-    second to last)."""
+
+    Mutations run (each alone, in a scratch copy of the package, the background job included;
+    unmutated the test passes):
+    * `ranking` sorting ascending (``key=lambda k: scores[k]``): fails at the top-two check, order
+      m_pst, k_pst, p_amb, T_amb, V_d, A_pst (its tau against the thesis would be -11/15);
+    * lambda left out of (4.40) in `normed_index` (``s = rms / safe[:, None]``): fails at the
+      top-two check, order V_d, A_pst, T_amb, m_pst, k_pst, p_amb (tau 7/15, under the bound too).
+    The 1/T of (4.40) left out is common to all parameters of a run and leaves this ranking as
+    it is (run: the test passes); the next test catches it."""
     from scipy.stats import kendalltau
 
     normed = worker("m2")["normed_working"]
@@ -135,8 +142,12 @@ def test_save_writes_the_cli_layout(worker):
     normed = json.loads(open(f"{out}/normed.json").read())
     assert set(normed) == set(sens.FIG42_PARAMS)
     # (4.40) written again here (not `normed_index`, which wrote the file): trapezoidal rms of
-    # S over [t0, t1], times |lambda|, over the state's span (caught: the file written from S
-    # without lambda, or with the rms over samples instead of time)
+    # S over [t0, t1], times |lambda|, over the state's span. Mutations of `normed_index` run
+    # (each alone, scratch copy of the package, the background job included; unmutated the test
+    # passes), each failing at the first entry (A_pst, p_ch), expected 0.11509:
+    # lambda_i left out (``s = rms / safe[:, None]``): 5.0701; the 1/T left out (T = 0.05 s):
+    # 0.025735 (a factor sqrt(T)); the rms as a mean over the samples instead of the
+    # trapezoidal time average (``jnp.sqrt(jnp.mean(S**2, axis=0))``): 0.11629 (1 % off).
     t, y, S, lam = (np.asarray(z[k], float) for k in ("t", "y", "S", "lam"))
     rms = np.sqrt(np.trapezoid(S**2, t, axis=0) / (t[-1] - t[0]))  # (n, p)
     expect = rms * np.abs(lam)[None, :] / np.ptp(y, axis=0)[:, None]

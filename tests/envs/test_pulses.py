@@ -70,8 +70,21 @@ def test_nan_actions_are_counted_close_the_valves_and_leave_the_debt_alone(flow_
     """A NaN action is reported (``bad_action`` on exactly the NaN intervals), commands no flow
     and no valve there, and leaves the modulator's debt as it was. (The observation is cleaned
     by design, so its finiteness is not evidence and is not asserted.)
-    Caught: the NaN passed on to the decoder as a demand (sigma NaN, not 0), the flag raised on
-    the wrong intervals, the debt charged with the NaN interval."""
+
+    Mutations run (each alone, in a scratch copy of the package; unmutated the test passes):
+    * `ActionCoding.clip` without ``a = jnp.where(jnp.isfinite(a), a, 0.0)`` (the NaN flagged but
+      passed on to the decoder): fails at the sigma check, sigma NaN on all 10 NaN intervals;
+    * `ActionCoding.clip` with ``bad = jnp.asarray(False)`` (replaced by 0 but not flagged): fails
+      at the ``bad`` check, 10 of 30 intervals mismatched (exactly the NaN ones);
+    * `Flow.modulate` without its finiteness guard (``a0 = jnp.clip(a[0], -1, 1)``, ``on =
+      pulse_fraction > 0``): the modulator turns the NaN into a finite action, so ``bad`` is never
+      raised: fails at the ``bad`` check, 10 of 30 mismatched;
+    * `Flow.modulate` charging the debt with the NaN (``a0`` unguarded, the debt updated wherever
+      pulse_fraction > 0, the action path unchanged): the debt is NaN from the first NaN interval
+      on and no finite demand pulses again: fails at the non-vacuity check (0 actuations on the
+      finite intervals), before the debt comparison is reached;
+    * the same with the NaN charged as a finite 1 % demand (``jnp.where(ok, a[0], 0.01)``): every
+      check passes but the debt comparison, which fails on all 10 NaN intervals."""
     core, params, run = flow_env
     acts = jnp.asarray([[0.02], [jnp.nan], [0.02]] * 10)
     out = jax.tree_util.tree_map(np.asarray, run(acts, params.replace(pulse_fraction=0.1)))

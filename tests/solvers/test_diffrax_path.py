@@ -102,18 +102,16 @@ def test_failures_are_results_and_throw_works_under_jit():
     assert tr.result == epcjax.RESULTS.max_steps_reached and int(tr.result_code) == 1
     assert epcjax.RESULTS[tr.result].startswith("The maximum number of solver steps")
 
-    def run(y0, throw):
-        return epcjax.solve(m2, setup.inputs, y0, 0.3, n_save=11, config=cfg, throw=throw).y
+    def run(y0, t1):  # t1 traced: one compilation for the failing and the succeeding solve
+        return epcjax.solve(m2, setup.inputs, y0, t1, n_save=11, config=cfg, throw=True).y
 
     y0 = jnp.asarray(setup.y0)
-    assert np.all(np.isinf(np.asarray(jax.jit(lambda y: run(y, False))(y0))[-1]))  # no throw: a value
+    throwing = jax.jit(run)
+    assert np.all(np.isfinite(np.asarray(throwing(y0, 1e-5))))  # 20 steps suffice: no error
     with pytest.raises(Exception, match="M2 solve failed"):
-        jax.block_until_ready(jax.jit(lambda y: run(y, True))(y0))
+        jax.block_until_ready(throwing(y0, 0.3))
     with pytest.raises(Exception, match="M2 solve failed"):
-        jax.block_until_ready(jax.jit(jax.vmap(lambda y: run(y, True)))(jnp.stack([y0, y0])))
-    ok = epcjax.SolverConfig()
-    good = jax.jit(lambda y: epcjax.solve(m2, setup.inputs, y, 0.05, n_save=11, config=ok).y)(y0)
-    assert np.all(np.isfinite(np.asarray(good)))
+        jax.block_until_ready(jax.vmap(run, in_axes=(None, 0))(y0, jnp.asarray([1e-5, 0.3])))
 
 
 def test_solver_objects_and_names():
