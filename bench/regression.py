@@ -105,7 +105,7 @@ def main(argv=None) -> None:
             for r in range(args.rounds):
                 for which in ("base", "new") if r % 2 == 0 else ("new", "base"):
                     res = run_version(str(wt) if which == "base" else None, args.repeats)
-                    assert (which == "base") == str(wt) in res["file"], (which, res["file"])
+                    assert (which == "base") == (str(wt) in res["file"]), (which, res["file"])
                     per[which].append(res["rows"])
                     print(which, json.dumps(res["rows"]), flush=True)
         finally:

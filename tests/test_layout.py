@@ -151,6 +151,18 @@ def test_no_lower_layer_imports_a_higher_one():
     assert not bad, "\n".join(bad)
 
 
+def test_the_solver_layer_names_no_plant():
+    """epcjax.solvers sees models only through their abstract bases (models/base.py)."""
+    bad = []
+    for m in MODULES:
+        if m.startswith("epcjax.solvers"):
+            for target, _, line in _imports(m):
+                t = _ours(target)
+                if t is not None and t.startswith("epcjax.models") and t != "epcjax.models.base":
+                    bad.append(f"{m}:{line} imports {t}")
+    assert not bad, "\n".join(bad)
+
+
 @pytest.mark.parametrize("limit", [500])
 def test_no_module_is_a_god_file(limit):
     big = {m: n for m, p in MODULES.items() if (n := len(p.read_text().splitlines())) > limit}

@@ -1,6 +1,6 @@
 """The three plant models as diffrax-ready vector fields: `M0` (16 states), `M1`, `M2` (3 states)."""
 
-from .base import PlantModel, Sparsity, ValveChamberPlant
+from .base import HybridPlant, PlantModel, Sparsity, ValveChamberPlant
 from .m0 import M0
 from .m1 import M1
 from .m2 import M2
@@ -22,4 +22,4 @@ def make_model(name: str, params=None, smoothing=None) -> PlantModel:
     return MODELS[key](params=params, smoothing=smoothing)
 
 
-__all__ = ["PlantModel", "Sparsity", "ValveChamberPlant", "M0", "M1", "M2", "Metered", "METER_NAMES", "MODELS", "make_model"]
+__all__ = ["PlantModel", "HybridPlant", "Sparsity", "ValveChamberPlant", "M0", "M1", "M2", "Metered", "METER_NAMES", "MODELS", "make_model"]

@@ -167,3 +167,29 @@ class ValveChamberPlant(PlantModel):
     def chamber_pressure_index(self) -> int:
         """The index of p_ch within the chamber/piston block."""
         return self.state_names.index("p_ch") - 3 * self.n_valves
+
+
+class HybridPlant(PlantModel):
+    """A plant with discrete modes that an exact (hard-mode) solve integrates phase by phase
+    (`epcjax.solvers.solve_hybrid`): each phase is a smooth solve with the mode fixed, ended by
+    the next input switch or by `phase_condition` crossing zero.
+
+    Host-side methods take and return numpy states; `phase_condition` is traced.
+    """
+
+    @abc.abstractmethod
+    def needs_phases(self) -> bool:
+        """Whether a solve of this model must run phase by phase (hard mode, mode not fixed)."""
+
+    @abc.abstractmethod
+    def start_phase(self, inputs, t, y, first: bool) -> "HybridPlant":
+        """The model with the discrete mode of the phase that starts at ``t`` in state ``y``
+        (``first``: the solve's first phase, no mode decided yet)."""
+
+    @abc.abstractmethod
+    def phase_condition(self, t, y, inputs) -> Float[Array, ""]:
+        """Positive inside the current phase; its first down-crossing ends the phase."""
+
+    @abc.abstractmethod
+    def after_event(self, inputs, t, y) -> tuple[np.ndarray, "HybridPlant"]:
+        """``(state, model)`` after an event ended a phase at ``t``: the automaton's resets."""

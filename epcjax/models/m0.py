@@ -16,7 +16,7 @@ from ..physics import chamber, piston, power_stage, valve
 from ..physics.flow import orifice_flow
 from ..smoothing import DEFAULT, Smoothing
 from ..switches import sign
-from .base import Sparsity, ValveChamberPlant
+from .base import HybridPlant, Sparsity, ValveChamberPlant
 
 VALVES = ("sl", "bl", "se", "be")
 STATE_NAMES = tuple(f"{q}_{j}" for j in VALVES for q in ("i", "v", "x")) + ("m_ch", "p_ch", "v_pst", "x_pst")
@@ -31,12 +31,16 @@ def _four_valves(params: Params) -> Valve:
 
 
 FREE, SLIP, STICK = 0, 1, 2  # friction modes, see `HybridMode`
+V_TOL = 1e-9  # m/s: a slip phase ends once the velocity has reversed by this much
+F_TOL = 1e-6  # N: a stick phase ends once |F_applied| exceeds F_c by this much
+CURRENTS = np.array([0, 3, 6, 9])  # indices of i_sl, i_bl, i_se, i_be in (2.46)
+V_PST = 14  # index of v_pst in (2.46)
 
 
 class HybridMode(eqx.Module):
     """Discrete state of the hard-mode hybrid automaton (leaves: no recompilation).
 
-    Ordinary solves leave it at its default. The exact hard-mode solver `epcjax.solvers._hybrid` sets it
+    Ordinary solves leave it at its default. The exact hard-mode solve (`M0.start_phase`) sets it
     phase by phase:
 
     * ``friction`` = `FREE` (0): F_fr = F_c sign(v_pst) with the smoothing's width;
@@ -107,7 +111,7 @@ def _m0_sparsity() -> Sparsity:
 _M0_SPARSITY = _m0_sparsity()
 
 
-class M0(ValveChamberPlant):
+class M0(ValveChamberPlant, HybridPlant):
     """The detailed model: four valves with power stages, chamber mass and energy, piston.
 
     State (2.46): [i, v, x] for sl, bl, se, be, then m_ch [kg], p_ch [Pa], v_pst [m/s],
@@ -245,6 +249,59 @@ class M0(ValveChamberPlant):
         mode = self.mode.friction
         return jnp.where(mode == SLIP, F_c * self.mode.direction, jnp.where(mode == STICK, applied, free))
 
+    # --- the hybrid automaton of the hard mode (`epcjax.solvers.solve_hybrid`) ----------------
+    # Coulomb friction (Table 2.6): a slip phase (direction s, F_fr = s F_c) ends when s v_pst
+    # falls below -V_TOL (the piston stopped; it then sticks if |F_applied| <= F_c, else slips
+    # towards F_applied); a stick phase (F_fr = F_applied) ends when |F_applied| exceeds
+    # F_c + F_TOL. The power stage (Table 2.2): an avalanching coil (md = 0, i > 0) ends its phase
+    # when i crosses 0; i is then set to 0 and the valve marked released (u_term = 0 held exactly
+    # until it is switched on). V_TOL and F_TOL only make each condition start strictly positive.
+
+    def needs_phases(self) -> bool:
+        from ..validation import is_concrete
+
+        friction = self.mode.friction
+        return bool(self.smoothing.hard and is_concrete(friction) and int(np.asarray(friction)) == FREE)
+
+    def _friction_at_rest(self, inputs, t, y):
+        # t and y as arrays: filter_jit treats a Python float as static (a recompile per phase)
+        applied, F_c = (float(v) for v in _piston_forces_jit(self, inputs, jnp.asarray(t, float), jnp.asarray(y, float)))
+        return (STICK, 0.0) if abs(applied) <= F_c else (SLIP, float(np.sign(applied)))
+
+    def start_phase(self, inputs, t, y, first: bool) -> "M0":
+        y = np.asarray(y, dtype=float)
+        friction, direction = int(np.asarray(self.mode.friction)), float(np.asarray(self.mode.direction))
+        if first:
+            friction, direction = (SLIP, float(np.sign(y[V_PST]))) if y[V_PST] != 0.0 else self._friction_at_rest(inputs, t, y)
+        elif friction == STICK:  # a stick phase that ended (breakaway) is re-decided here
+            friction, direction = self._friction_at_rest(inputs, t, y)
+        md = np.asarray(inputs(jnp.asarray(t), jnp.asarray(y), self))
+        released = (md <= 0.0) & (y[CURRENTS] <= 0.0)  # a switched-off coil without current
+        return eqx.tree_at(lambda m: m.mode, self, HybridMode(friction=friction, direction=direction, released=released))
+
+    def phase_condition(self, t, y, inputs):
+        applied, F_c = self.piston_forces(self.algebraic(y, inputs(t, y, self)))
+        mode = self.mode
+        friction = jnp.where(mode.friction == SLIP, (mode.direction * y[V_PST] + V_TOL) / 1e-3,
+                             (F_TOL + F_c - jnp.abs(applied)) / 1e3)  # fmt: skip
+        md = inputs(t, y, self)
+        avalanche = (md <= 0.0) & (~mode.released)
+        currents = jnp.where(avalanche, y[CURRENTS], 1.0)  # [A]
+        return jnp.minimum(friction, jnp.min(currents))
+
+    def after_event(self, inputs, t, y):
+        y = np.array(y, dtype=float)
+        mode = self.mode
+        md = np.asarray(inputs(jnp.asarray(t), jnp.asarray(y), self))
+        avalanche = (md <= 0.0) & ~np.asarray(mode.released)
+        y[CURRENTS] = np.where(avalanche & (y[CURRENTS] <= 1e-12), 0.0, y[CURRENTS])
+        friction, direction = int(np.asarray(mode.friction)), float(np.asarray(mode.direction))
+        if friction == SLIP and direction * y[V_PST] <= 0.0:
+            y[V_PST] = 0.0  # the piston stopped
+            friction, direction = self._friction_at_rest(inputs, t, y)
+        return y, eqx.tree_at(lambda m: m.mode, self, HybridMode(friction=friction, direction=direction,
+                                                                  released=mode.released))  # fmt: skip
+
     def outputs(self, t, y, md):
         """u_term_* [V], sigma_* [kg/s], T_ch [K], V_ch [m^3] and the measured outputs (2.69)."""
         p = self.params
@@ -255,6 +312,13 @@ class M0(ValveChamberPlant):
         out["V_ch"] = a.V
         out["y"] = measured_outputs(y, p)
         return out
+
+
+def _piston_forces(model: M0, inputs, t, y):
+    return model.piston_forces(model.algebraic(y, inputs(t, y, model)))
+
+
+_piston_forces_jit = eqx.filter_jit(_piston_forces)  # the host-side stick/slip decisions
 
 
 def measured_outputs(y, params: Params):

@@ -22,7 +22,7 @@ import numpy as np
 from jaxtyping import Array
 
 from ..inputs import Input, adapt_to_model
-from ..models.base import PlantModel
+from ..models.base import HybridPlant, PlantModel
 from ..validation import is_concrete
 from ._config import SolverConfig
 from ._hybrid import solve_hybrid
@@ -46,14 +46,9 @@ def check_y0(model: PlantModel, y0) -> None:
 
 
 def needs_hybrid(model) -> bool:
-    """Hard-mode M0 in its default discrete mode is solved phase by phase (`epcjax.solvers.solve_hybrid`)."""
-    mode = getattr(model, "mode", None)
-    return (
-        mode is not None
-        and model.smoothing.hard
-        and is_concrete(mode.friction)
-        and int(np.asarray(mode.friction)) == 0
-    )
+    """A hard-mode hybrid plant (M0) in its default discrete mode is solved phase by phase
+    (`epcjax.solvers.solve_hybrid`)."""
+    return isinstance(model, HybridPlant) and model.needs_phases()
 
 
 def output_grid(t0: float, t1, n_save: int) -> Array:

@@ -76,16 +76,16 @@ def test_hybrid_friction_decision_does_not_recompile(monkeypatch):
     """The hard-mode (hybrid) solve decides stick or slip at every phase start through a jitted
     force evaluation; a phase start time passed as a Python float was static to equinox's
     filter_jit, so every phase recompiled it (~1 s each; 30 s of a 1.4 s clutching run)."""
-    hybrid = importlib.import_module("epcjax.solvers._hybrid")
+    m0_mod = importlib.import_module("epcjax.models.m0")
     traces = []
 
     def counting(model, inputs, t, y):
         traces.append(float(jnp.size(t)))  # runs once per trace
-        return hybrid._forces(model, inputs, t, y)
+        return m0_mod._piston_forces(model, inputs, t, y)
 
-    monkeypatch.setattr(hybrid, "_forces_jit", eqx.filter_jit(counting))
+    monkeypatch.setattr(m0_mod, "_piston_forces_jit", eqx.filter_jit(counting))
     model = epcjax.make_model("m0", smoothing="hard")
     setup = epcjax.get_scenario("clutching").setup("m0")
-    decisions = [hybrid._friction_at_rest(model, setup.inputs, t, np.asarray(setup.y0)) for t in (0.0, 0.25, 0.61, 1.3)]
+    decisions = [model._friction_at_rest(setup.inputs, t, np.asarray(setup.y0)) for t in (0.0, 0.25, 0.61, 1.3)]
     assert len(traces) == 1, traces
-    assert all(d in ((hybrid.STICK, 0.0), (hybrid.SLIP, 1.0), (hybrid.SLIP, -1.0)) for d in decisions), decisions
+    assert all(d in ((m0_mod.STICK, 0.0), (m0_mod.SLIP, 1.0), (m0_mod.SLIP, -1.0)) for d in decisions), decisions
