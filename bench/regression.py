@@ -3,9 +3,9 @@
     python bench/regression.py [--base da7467e] [--rounds 3] [--repeats 5]
 
 The earlier commit is checked out into a temporary git worktree and imported through
-``PYTHONPATH``; each round runs one fresh process per version, alternating (so that both see the
-same machine load), and each process compiles once and then times ``--repeats`` calls of every
-row. Reported: medians over the rounds' medians, and the ratio new / base. Rows: the default
+``PYTHONPATH``; each round runs one fresh process per version at the same time, each pinned to
+one core (``taskset``; the cores swap every round), so that both see the same machine load at the
+same moment; each process compiles once and then times ``--repeats`` calls of every row. Reported: medians over the rounds' medians, and the ratio new / base. Rows: the default
 solve of M0, M1, M2 (clutching), M0's S(t) by jacfwd for 6 parameters with ROS34PW2, M0's
 reverse gradient, a vmapped M2 batch of 256, and a batch-64 step of the M0 env core.
 Writes bench/results/regression.{json,md}.
@@ -78,15 +78,19 @@ print("ROWS" + json.dumps({"file": epcjax.__file__, "rows": rows}))
 """
 
 
-def run_version(pythonpath: str | None, repeats: int) -> dict:
+def start_version(pythonpath: str | None, repeats: int, core: int) -> subprocess.Popen:
     env = dict(os.environ)
     if pythonpath:
         env["PYTHONPATH"] = pythonpath + os.pathsep + env.get("PYTHONPATH", "")
-    out = subprocess.run([sys.executable, "-c", WORKER, str(repeats)], env=env, capture_output=True, text=True,
-                         cwd=pythonpath or str(ROOT))  # fmt: skip
-    if out.returncode != 0:
-        raise RuntimeError(f"worker failed ({pythonpath or 'this checkout'}):\n{out.stderr[-3000:]}")
-    line = next(ln for ln in out.stdout.splitlines() if ln.startswith("ROWS"))
+    return subprocess.Popen(["taskset", "-c", str(core), sys.executable, "-c", WORKER, str(repeats)], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=pythonpath or str(ROOT))  # fmt: skip
+
+
+def collect(proc: subprocess.Popen, what: str) -> dict:
+    out, err = proc.communicate()
+    if proc.returncode != 0:
+        raise RuntimeError(f"worker failed ({what}):\n{err[-3000:]}")
+    line = next(ln for ln in out.splitlines() if ln.startswith("ROWS"))
     return json.loads(line[4:])
 
 
@@ -103,19 +107,22 @@ def main(argv=None) -> None:
         try:
             per = {"base": [], "new": []}
             for r in range(args.rounds):
-                for which in ("base", "new") if r % 2 == 0 else ("new", "base"):
-                    res = run_version(str(wt) if which == "base" else None, args.repeats)
+                cores = {"base": r % 2, "new": 1 - r % 2}
+                procs = {w: start_version(str(wt) if w == "base" else None, args.repeats, cores[w]) for w in per}
+                for which, proc in procs.items():
+                    res = collect(proc, which)
                     assert (which == "base") == (str(wt) in res["file"]), (which, res["file"])
                     per[which].append(res["rows"])
-                    print(which, json.dumps(res["rows"]), flush=True)
+                    print(which, f"core {cores[which]}", json.dumps(res["rows"]), flush=True)
         finally:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(wt)], capture_output=True)
     names = list(per["new"][0])
     med = {w: {n: statistics.median(r[n] for r in per[w]) for n in names} for w in per}
     rows = [dict(row=n, base_s=med["base"][n], new_s=med["new"][n], ratio=med["new"][n] / med["base"][n]) for n in names]
     lines = [f"# This checkout against {args.base}, side by side (bench/regression.py)", "",
-             f"{args.rounds} rounds of one fresh process per version, alternating; each the median of {args.repeats} "
-             "calls after a compile. Ratio < 1.05: no regression beyond 5 %.", "",
+             f"{args.rounds} rounds of one fresh process per version running at the same time, each pinned to one "
+             f"core (swapped every round); each figure the median over rounds of the median of {args.repeats} calls "
+             "after a compile. Ratio <= 1.05: no regression beyond 5 %.", "",
              "| row | base [s] | new [s] | new / base |", "|---|---|---|---|"]  # fmt: skip
     for r in rows:
         lines.append(f"| {r['row']} | {r['base_s']:.4f} | {r['new_s']:.4f} | {r['ratio']:.3f} |")

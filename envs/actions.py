@@ -217,7 +217,7 @@ class Signed(ActionCoding):
 
 class Flow(ActionCoding):
     """a in [-1, 1] scaled like `Sigma` to a demanded sigma_v, which the dynamic decomposition of
-    the controller issue (`DynamicDecomposition`, Section 5.4.2: PWM on-times from the valve
+    the control package (`DynamicDecomposition`, Section 5.4.2: PWM on-times from the valve
     characteristics (5.22); the packaged M0 measurement on M0, the ideal characteristic on M1)
     turns into valve commands: the agent is the position controller of Fig. 5.1. On M1 with
     ``pwm=False`` the proportional duties of `flow_to_duty` instead.

@@ -153,8 +153,9 @@ def _members_matrix(grid, members, names_hint=None):
     return names, ("member",), {"member": np.arange(len(members))}, (len(members),), lam
 
 
-def _validate_members(model: PlantModel, names, lam) -> None:
-    """Concrete checks of every member (one batched call; on failure, find the first bad member)."""
+def validate_members(model: PlantModel, names, lam) -> None:
+    """Raise ValueError naming the first member whose parameters are invalid (``lam`` (n, p) for
+    ``names``; one batched check, then a search for the first bad member)."""
     try:
         P.replace(model.params, **{n: lam[:, k] for k, n in enumerate(names)})
         return
@@ -246,7 +247,7 @@ def sweep(
     if not devices:
         raise ValueError("devices must list at least one device (or be None for jax.devices()), got []")
     names, axes, coords, shape, lam = _members_matrix(grid, members)
-    _validate_members(model, names, lam)
+    validate_members(model, names, lam)
     config = SolverConfig() if config is None else config
     if config.adjoint != "recursive":
         config = dataclasses.replace(config, adjoint="recursive")

@@ -98,29 +98,12 @@ def _read_members(path: str) -> list[dict]:
     return members
 
 
-def _check_members(model, names, lam) -> None:
-    """Every member builds a valid parameter set (the package's constructors check the values)."""
-    from .. import params as P
-
-    try:  # one batched check; on failure, find the first bad member
-        P.replace(model.params, **{n: lam[:, k] for k, n in enumerate(names)})
-        return
-    except ValueError:
-        pass
-    for k in range(lam.shape[0]):
-        try:
-            P.replace(model.params, **{n: lam[k, j] for j, n in enumerate(names)})
-        except ValueError as err:
-            vals = ", ".join(f"{n}={lam[k, j]:.6g}" for j, n in enumerate(names))
-            raise ValueError(f"sweep member {k} ({vals}) is invalid: {err}") from None
-
-
 def run(args: argparse.Namespace) -> int:
     import jax
     import numpy as np
 
     from .. import make_model
-    from ..analysis.sweep import grid_from_spec, sweep
+    from ..analysis.sweep import grid_from_spec, sweep, validate_members
     from ..analysis.sensitivity import check_names, make_problem
 
     if bool(args.grid) == bool(args.members):
@@ -144,7 +127,7 @@ def run(args: argparse.Namespace) -> int:
             except (TypeError, ValueError) as err:
                 raise ValueError(f"member values must be numbers: {err}") from None
         model = make_model(args.model)
-        _check_members(model, names, lam)
+        validate_members(model, names, lam)
     if args.sort_by is not None and args.sort_by not in names:
         raise UsageError(f"argument --sort-by: must be one of the swept names {', '.join(names)}, got {args.sort_by!r}")
     if args.plot_state not in model.state_names:

@@ -93,7 +93,7 @@ def make_loop(name: str, plant_params=None, smc: dict | None = None, lq_Q=None, 
 
 
 def smc_baseline(plant_params=None, observer: bool = False, noise: float | None = None, rtol: float | None = None):
-    """The SMC baseline on M0 for other modules (the environment issue): SMC3 (sliding mode +
+    """The SMC baseline on M0 for other modules (the environments, the RL benchmark): SMC3 (sliding mode +
     dynamic mass-flow decomposition, 5 ms, true state) or, ``observer=True``, SMC4 (high-gain
     observer, 2 % sensor noise unless ``noise``). A `ClosedLoop`; drive it with
     ``epcjax.control.loop.init_state`` / ``step`` / ``run`` / ``simulate``, or get its action

@@ -156,9 +156,8 @@ def integrate(
             # one scatter of the (up to SAVE_WINDOW) valid rows; the others go to a spare last row
             # that is dropped at the end, so that every output row is written once (the
             # checkpointed loop's reverse pass needs that; an out-of-bounds "drop" does not work
-            # there: equinox reads the cotangent back with a clamped index). Measured 85 -> 41 us
-            # per M0 step against eight predicated single-row writes, whose selects copied the
-            # whole buffer on every write.
+            # there: equinox reads the cotangent back with a clamped index). Predicated single-row
+            # writes instead would copy the whole buffer on every write.
             ks = st.save_index + jnp.arange(SAVE_WINDOW, dtype=st.save_index.dtype)
             kk = jnp.minimum(ks, nts - 1)
             valid = accept & (ks < nts) & (ts[kk] <= t_new)
@@ -216,8 +215,8 @@ def integrate(
         num_steps=zero, num_accepted=zero, num_rejected=zero, result=jnp.asarray(SUCCESS, jnp.int32),
     )  # fmt: skip
     # every step kept (checkpoints == max_steps) is equinox's special case without recomputation
-    # and without the treeverse bookkeeping: M0 clutching's reverse gradient 0.80 s against
-    # 2.00 s with equinox's default sqrt(2 max_steps) checkpoints (ros34pw2; bench/gradients.py)
+    # and without the treeverse bookkeeping: a reverse gradient in less than half the time of
+    # equinox's default sqrt(2 max_steps) checkpoints (bench/gradients.py)
     ck = max_steps if checkpoints is None else min(int(checkpoints), max_steps)
     final = eqxi.while_loop(cond, body, init, max_steps=max_steps, buffers=lambda st: st.ys, kind=kind,
                             **({"checkpoints": ck} if kind == "checkpointed" else {}))  # fmt: skip

@@ -22,13 +22,10 @@ block Jacobi waveform relaxation:
    (values x_j, slopes v_j = dx_j/dt, both states of the valve block);
 3. ``sweeps`` > 1 repeats 1-2 with p_ch(t) from the previous chamber solve.
 
-Measured against a monolithic solve at 1e-9 on the env's random duties (bench/split_scheme.py,
-docs/performance.md "The split scheme in the env"): over env rollouts at the env's 1e-4 one
-sweep is more accurate in x_pst than the monolithic solve at the same tolerance (12x in the
-max, 7x in the RMS error; the block error norms do not dilute the valve and chamber errors),
-and the M0 env runs 3.4x faster at batch 1024; a second sweep buys nothing measurable at the
-env level and halves the speed. Its own error (p_ch held in the valve blocks, the stroke grid)
-is ~1 um / 20 Pa over 40-step rollouts.
+At the env's tolerance one sweep is both more accurate in x_pst than the monolithic solve (the
+block error norms do not dilute the valve and chamber errors) and several times faster under
+vmap; a second sweep buys nothing measurable. Figures: bench/split_scheme.py,
+docs/performance.md "The split scheme in the env".
 
 Why hand-written: the waveform relaxation over blocks with their own step sizes is not in
 diffrax (its multi-term solvers share one step sequence); the blocks' steps are the fused
