@@ -184,7 +184,8 @@ def combine(coefs: np.ndarray, Ks: list, like):
 
 def dense_value(th, z, z_new, D):
     """The dense output at the step fraction ``th`` in [0, 1] (broadcasts over leading axes of
-    ``th``); ``D`` is the (3, n) coefficient array of `AbstractRosenbrock.rosenbrock_step`."""
+    ``th``); ``D`` the three coefficient vectors of `AbstractRosenbrock.rosenbrock_step` (a
+    tuple or a (3, n) array)."""
     th1 = 1.0 - th
     return th1 * z + th * (z_new + th1 * (D[0] + th * (D[1] + th * D[2])))
 
@@ -267,7 +268,7 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
         t_stop = jnp.maximum(jnp.nextafter(t1, t0), t0)
         y1, err, D = self.rosenbrock_step(lambda t, y: terms.vf(t, y, args), t0, y0, t1 - t0, t_stop,
                                           autonomous=self.autonomous, sparsity=self.sparsity)  # fmt: skip
-        return y1, err, dict(y0=y0, y1=y1, D=D), None, diffrax.RESULTS.successful
+        return y1, err, dict(y0=y0, y1=y1, D=jnp.stack(D)), None, diffrax.RESULTS.successful
 
     def rosenbrock_step(self, f, t, z, h, t_stop, *, autonomous: bool, sparsity: Sparsity | None):
         """One step of size ``h`` from ``(t, z)``: ``(z_new, err, D)``.
@@ -278,8 +279,9 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
             autonomous: f does not depend on t within the step (df/dt is skipped).
             sparsity: the `Sparsity` of df/dz for the finite-difference Jacobian, or ``None``.
         Returns:
-            the new state, the error estimate (same shape) and the (3, n) dense-output
-            coefficients (`dense_value`).
+            the new state, the error estimate (same shape) and the three dense-output
+            coefficient vectors (`dense_value`; a tuple, not stacked: the fused loop's kernels
+            then read them without a copy).
         """
         tab = self.tableau
         s = tab.A.shape[0]
@@ -332,7 +334,7 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
         else:
             err = combine(tab.E, Ks, z)
             z_new = z + combine(tab.M, Ks, z)
-        D = jnp.stack([combine(H[m], Ks, z) for m in range(3)])
+        D = tuple(combine(H[m], Ks, z) for m in range(3))
         return z_new, err, D
 
 
