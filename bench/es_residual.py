@@ -1,5 +1,5 @@
 """Gradient-free training of the SMC3 residual on the M1 PWM env (OpenAI-ES, evosax), then its
-evaluation on M0 like `epcjax evaluate` (issue 5: an experiment, results in docs/rl.md).
+evaluation on M0 like `epcjax evaluate` (an experiment, results in docs/rl.md).
 
     pip install -e ".[rl]"       # evosax is in the rl extra
     python bench/es_residual.py [--generations 60] [--population 32] [--sigma 0.05]

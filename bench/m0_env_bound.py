@@ -47,12 +47,12 @@ from _common import machine, write
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from envs.core import TS, ClutchCore  # noqa: E402
 
-from epcjax.solvers import _fused, _prepare, _rosenbrock  # noqa: E402
+from epcjax.solvers import _fused, _rosenbrock  # noqa: E402
 from epcjax.models import Metered  # noqa: E402
 from epcjax.inputs import DutySchedule  # noqa: E402
 from epcjax.models.m0 import M0  # noqa: E402
 
-TARGET = 1e4  # env steps/s at batch 1024 (issue 6)
+TARGET = 1e4  # env steps/s at batch 1024, the former target for the M0 env
 
 
 def env_pieces(core: ClutchCore, params, batch: int, n_steps: int, rounds: int) -> dict:
@@ -114,7 +114,7 @@ def part_costs(core: ClutchCore, params, batch: int, iters: int, rounds: int) ->
     h = 1e-5  # s: a typical step inside a valve transient
 
     def f_of(plant_p, d):
-        fast = _prepare.prepare_model(Metered(core.plant_model(plant_p, params.smoothing)))
+        fast = Metered(core.plant_model(plant_p, params.smoothing)).for_fast_loop()
         u = DutySchedule.constant(d, allow_ic1=True)
         return lambda t, z: fast.vector_field(t, z * scale, u(t, z * scale, fast)) / scale
 

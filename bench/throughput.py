@@ -146,7 +146,7 @@ def env_like(model_name: str, batch: int, n_steps: int, substeps, check_lanes: i
 
 
 def env_throughput(model_name: str, batch: int, n_steps: int, **core_kw) -> dict:
-    """Env steps per second of the vectorised functional env (envs/core.py, issue 5): ``jax.vmap``
+    """Env steps per second of the vectorised functional env (envs/core.py): ``jax.vmap``
     of ``ClutchCore.step`` over ``batch`` envs, ``lax.scan`` over ``n_steps`` steps with uniform
     random actions, one jit."""
     import sys as _sys
@@ -259,11 +259,11 @@ def main(argv=None) -> dict:
 
 
 def env_section(payload: dict, args) -> list[str]:
-    """Measure the vectorised env (issue 5's code) into ``payload["env"]``; its Markdown lines."""
+    """Measure the vectorised env into ``payload["env"]``; its Markdown lines."""
     lines = []
     payload["env"] = []
-    # M2: the registered default (RK4 since 2026-12-17) and the adaptive Tsit5 it replaced; M0: the
-    # default split scheme (since 2026-12-18) and the monolithic adaptive solve it replaced
+    # M2: the registered default (RK4) beside the adaptive Tsit5; M0: the default split scheme
+    # beside the monolithic adaptive solve
     for model, kw, n in (("m2", {"action": "sigma"}, args.gym_steps), ("m2", {"action": "sigma", "integrator": "adaptive"}, args.gym_steps),
                          ("m0", {}, args.gym_m0_steps), ("m0", {"integrator": "adaptive"}, args.gym_m0_steps)):  # fmt: skip
         if model not in args.models:

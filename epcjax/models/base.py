@@ -47,9 +47,6 @@ class Sparsity:
         color.setflags(write=False)
         self.pattern, self.color = pattern, color
 
-    def __iter__(self):  # unpacks as the (pattern, color) pair it is
-        return iter((self.pattern, self.color))
-
     @property
     def n_colors(self) -> int:
         return int(self.color.max()) + 1

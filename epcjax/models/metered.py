@@ -70,6 +70,3 @@ class Metered(PlantModel):
 
     def outputs(self, t, y, u):
         return self.inner.outputs(t, y[: self.inner.n_states], u)
-
-    def for_fast_loop(self) -> "Metered":
-        return Metered(self.inner.for_fast_loop())

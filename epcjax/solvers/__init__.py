@@ -21,7 +21,6 @@ from ._fixed import rk4_interval as rk4_interval
 from ._hybrid import solve_hybrid as solve_hybrid
 from ._integrate import solve_jit as solve_jit
 from ._integrate import solve_options as solve_options
-from ._integrate import uses_fused_loop as uses_fused_loop
 from ._jit import CPU_COMPILER_OPTIONS as CPU_COMPILER_OPTIONS
 from ._jit import FilterJit as FilterJit
 from ._results import RESULTS as RESULTS

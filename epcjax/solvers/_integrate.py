@@ -11,8 +11,6 @@ returned `Trajectory.path` says which loop ran.
 
 from __future__ import annotations
 
-import dataclasses
-
 import diffrax
 import jax.numpy as jnp
 
@@ -39,12 +37,10 @@ def uses_fused_loop(config: SolverConfig, progress: bool, event=None) -> bool:
 def _solve_fused(model, inputs, y0, t0, t1, ts, config: SolverConfig) -> Trajectory:
     _prepare.check_fixed_steps(model, config.fixed_steps)
     scale = jnp.asarray(model.state_scale, dtype=float)
-    fast = _prepare.prepare_model(model)
-    solver = config.solver
-    sparsity = solver.sparsity if solver.sparsity is not None else _prepare.jacobian_sparsity(model)  # scaling the states keeps the pattern
+    fast, solver = _prepare.for_rosenbrock(model, inputs, t0, config.solver)
 
     def step_rhs(t_start, t_stop):
-        held = _prepare.hold(inputs, t_start)
+        held = inputs.held(t_start)
         inp = inputs if held is None else held
 
         def f(t, z):
@@ -57,8 +53,8 @@ def _solve_fused(model, inputs, y0, t0, t1, ts, config: SolverConfig) -> Traject
         step_rhs, y0 / scale, t0, t1, ts, inputs.jump_times(),
         rtol=config.rtol, atol=config.atol, dt0=config.dt0, pcoeff=config.pcoeff, icoeff=config.icoeff,
         max_steps=config.max_steps, kind="lax" if config.adjoint == "forward" else "checkpointed",
-        solver=solver, control=config.step_control, autonomous=_prepare.time_independent(model, inputs, t0),
-        fixed_steps=config.fixed_steps, sparsity=sparsity, checkpoints=config.checkpoints,
+        solver=solver, control=config.step_control, autonomous=solver.autonomous,
+        fixed_steps=config.fixed_steps, sparsity=solver.sparsity, checkpoints=config.checkpoints,
     )  # fmt: skip
     return Trajectory(
         t=ts, y=res.ys * scale, y_final=res.z_final * scale, result=from_code(res.result), t_reached=res.t_final,
@@ -73,17 +69,10 @@ def _solve_diffrax(model, inputs, y0, t0, t1, ts, config: SolverConfig, progress
                          "an event, a progress meter or adjoint='direct'")  # fmt: skip
     scale = jnp.asarray(model.state_scale, dtype=float)
     solver = make_solver(config)
-    if isinstance(solver, AbstractRosenbrock):
-        # what the fused loop uses too: the model's sparsity (scaling the states keeps the
-        # pattern), its precomputed load tables (an exact rewrite) and no df/dt where the model
-        # and the held input do not depend on t (steps land on the switching instants)
-        model = _prepare.prepare_model(model)
-        sparsity = solver.sparsity if solver.sparsity is not None else _prepare.jacobian_sparsity(model)
-        autonomous = solver.autonomous or _prepare.time_independent(model, inputs, t0)
-        solver = dataclasses.replace(solver, sparsity=sparsity, autonomous=autonomous)
     jumps = inputs.jump_times()
     jumps = None if jumps is None or jumps.shape[-1] == 0 else jnp.asarray(jumps, float)
-    if isinstance(solver, AbstractRosenbrock):  # the fused loop's controller: the same steps
+    if isinstance(solver, AbstractRosenbrock):  # as the fused loop runs it, under its controller: the same steps
+        model, solver = _prepare.for_rosenbrock(model, inputs, t0, solver)
         controller = QuantisedPIDController(rtol=config.rtol, atol=config.atol, pcoeff=config.pcoeff,
                                             icoeff=config.icoeff, jump_ts=jumps, control=config.step_control)  # fmt: skip
     else:

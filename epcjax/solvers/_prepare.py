@@ -1,4 +1,4 @@
-"""What the fused loop asks of a model and an input before it runs (nothing plant-specific here).
+"""What a Rosenbrock solve asks of the model and the input before it runs (no plant named here).
 
 The vector field is evaluated ~10-20 times per solver step, and on a CPU one evaluation costs
 the number of XLA kernels it launches, not its arithmetic. Two pieces launch many small kernels
@@ -12,19 +12,11 @@ for little work and have exact rewrites that the model and the input declare the
 
 from __future__ import annotations
 
+import dataclasses
+
 from ..inputs import Input
-from ..models.base import PlantModel, Sparsity
-
-
-def prepare_model(model: PlantModel) -> PlantModel:
-    """``model`` with its load tables precomputed (`PlantModel.for_fast_loop`; same values)."""
-    return model.for_fast_loop()
-
-
-def hold(inputs: Input, t) -> Input | None:
-    """The input on the solver step that starts at ``t`` without a time lookup (`Input.held`),
-    or ``None`` for inputs without such a form (those are evaluated at the stage times)."""
-    return inputs.held(t)
+from ..models.base import PlantModel
+from ._rosenbrock import AbstractRosenbrock
 
 
 def time_independent(model: PlantModel, inputs: Input, t) -> bool:
@@ -35,9 +27,14 @@ def time_independent(model: PlantModel, inputs: Input, t) -> bool:
     return (not model.depends_on_time) and (inputs if held is None else held).is_constant
 
 
-def jacobian_sparsity(model: PlantModel) -> Sparsity | None:
-    """The model's own `Sparsity` of df/dy (`PlantModel.jacobian_sparsity`), or ``None``."""
-    return model.jacobian_sparsity()
+def for_rosenbrock(model: PlantModel, inputs: Input, t0, solver: AbstractRosenbrock):
+    """``(model, solver)`` as both loops run them: the model with its load tables precomputed
+    (an exact rewrite), the solver with the model's Jacobian sparsity (scaling the states keeps
+    the pattern) unless it has its own, and without df/dt where neither the model nor the held
+    input depends on t (steps land on the switching instants)."""
+    sparsity = solver.sparsity if solver.sparsity is not None else model.jacobian_sparsity()
+    autonomous = solver.autonomous or time_independent(model, inputs, t0)
+    return model.for_fast_loop(), dataclasses.replace(solver, sparsity=sparsity, autonomous=autonomous)
 
 
 def check_fixed_steps(model: PlantModel, fixed_steps: int) -> None:

@@ -46,7 +46,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ..models.base import Sparsity, ValveChamberPlant
-from . import _fused, _prepare
+from . import _fused
 from ._config import ROSENBROCK, SolverConfig
 from ._results import from_code
 
@@ -131,7 +131,7 @@ def split_interval(
         raise ValueError(f"sweeps must be >= 1, got {sweeps}")
     if n_sub < 1:
         raise ValueError(f"n_sub must be >= 1, got {n_sub}")
-    model = _prepare.prepare_model(model)
+    model = model.for_fast_loop()
     nv_, n = model.n_valves, model.n_states
     nvs = 3 * nv_  # the valve blocks' states come first
     n_m = nv_ if meters else 0

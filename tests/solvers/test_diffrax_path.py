@@ -4,7 +4,6 @@ the fused loop, dense output, events, failures as `RESULTS` and `throw` under ji
 from __future__ import annotations
 
 import diffrax
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -128,4 +127,7 @@ def test_solver_objects_and_names():
         epcjax.Rodas5P(linear_solver="qr")
     assert epcjax.Rodas5P().order(None) == 5 and epcjax.Rodas5P().error_order(None) == 5.0
     assert epcjax.ROS34PW2().order(None) == 3 and epcjax.Rodas4().order(None) == 4
-    assert eqx.tree_equal(epcjax.Rodas5P(), epcjax.Rodas5P())
+    # the solver is a static field: a name and the object must give equal, equally hashed solvers
+    # (one jit cache entry for both)
+    by_name, by_object = epcjax.SolverConfig(solver="rodas5p").solver, epcjax.SolverConfig(solver=epcjax.Rodas5P()).solver
+    assert by_name == by_object and hash(by_name) == hash(by_object)

@@ -1,6 +1,6 @@
 """No recompilation for new parameter values, initial states, input schedules, horizons or
-tolerances (issue 6): `equinox.debug.assert_max_traces` on the solve, and the jit cache of the
-real entry point `epcjax.solve.solve_jit` does not grow."""
+tolerances: `equinox.debug.assert_max_traces` on the solve, and the jit cache of the
+real entry point `epcjax.solvers.solve_jit` does not grow."""
 
 from __future__ import annotations
 
