@@ -162,7 +162,8 @@ def summarize(members: list[dict]) -> dict:
                   "n_nan": int(np.sum(~np.isfinite(v)))}  # fmt: skip
     out["spec_pass_fraction"] = {n: float(np.mean([m["spec_pass"][n] for m in members])) for n in I.INDEX_NAMES}
     out["all_spec_fraction"] = float(np.mean([all(m["spec_pass"].values()) for m in members]))
-    out["all_spec_but_eps2_fraction"] = float(np.mean([m["spec_pass_without_eps2"] for m in members]))
+    out["all_spec_but_eps2_fraction"] = float(np.mean([all(v for k, v in m["spec_pass"].items() if not k.startswith("eps2"))
+                                                       for m in members]))  # fmt: skip
     return out
 
 

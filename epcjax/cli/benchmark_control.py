@@ -14,13 +14,15 @@ def register(sub) -> None:
         help="Reproduce Table 5.1: LQ, H-inf, SMC on M2; SMC1-3 (static/dynamic mass-flow decomposition) and "
         "SMC4 (observer + noise) on M0; writes table5_1.json/.md, NPZ per run and figures like Figs. 5.14-5.17.",
         description="Runs the step test (9 s) and the engagement test (18 s) of Section 5.6 for each controller "
-        "and writes DIR/table5_1.json (indices of MODEL.md 7, spec_pass, actuations, air_kg), DIR/table5_1.md "
-        "(beside the thesis' numbers), DIR/<controller>-<test>.npz and DIR/fig5.*.png. The M0 controllers take "
-        "minutes each; --quick shortens the tests (one step, one jump) for a smoke run.",
+        "and writes DIR/table5_1.json (the 18 indices of MODEL.md 7 with |eps|_2 as the mean absolute error "
+        "in % of X100, chi, spec_pass, the printed and RMS forms of (5.30) as eps2_printed_*/eps2_rms_*, "
+        "actuations, air_kg), DIR/table5_1.md (beside the thesis' numbers), DIR/<controller>-<test>.npz and "
+        "DIR/fig5.*.png. Each M0 controller takes about a minute on a 2-core CPU; --quick shortens the tests "
+        "(one step, one jump) for a smoke run.",
     )
     p.add_argument("--controllers", default="all",
-                   help="comma-separated subset of LQ,Hinf,SMC,SMC1,SMC2,SMC3,SMC4,SMCfull (default: all seven of "
-                        "Table 5.1)")  # fmt: skip
+                   help="comma-separated subset of LQ,Hinf,SMC,SMC1,SMC2,SMC3,SMC4 and the extras "
+                        "SMCfull,SMC1m1,SMC3m1 (default: the seven of Table 5.1)")  # fmt: skip
     p.add_argument("--quick", action="store_true", help="shortened tests (4.5 s step test, 3 s engagement test)")
     p.add_argument("--out", default="epcjax-out/control", help="output directory (default ./epcjax-out/control)")
     p.add_argument("--measure-lut", action="store_true",

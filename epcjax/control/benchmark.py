@@ -32,7 +32,6 @@ from pathlib import Path
 import numpy as np
 
 from . import indices as I
-from .base import X100
 from .sequences import get_test
 
 CONTROLLERS = ("LQ", "Hinf", "SMC", "SMC1", "SMC2", "SMC3", "SMC4")
@@ -122,24 +121,26 @@ def run_controller(name: str, tests=("step", "engagement"), quick: bool = False,
 
 
 def evaluate(results: dict) -> dict:
-    """Indices (MODEL.md 7), spec pass, actuations (R7) and air (R8) from {test: LoopResult}."""
+    """Indices (MODEL.md 7), spec pass, actuations (R7) and air (R8) from {test: LoopResult}.
+
+    Returns the 18 `indices.INDEX_NAMES` (NaN for a test not in ``results``), ``chi`` (5.31),
+    ``spec_pass`` ({index: bool}, all 18), the reported-only `indices.EPS2_EXTRA_NAMES` [%],
+    ``actuations`` (+ ``actuations_per_test``), ``air_kg`` (+ ``air_kg_per_test``) and ``timing``."""
     step, eng = results.get("step"), results.get("engagement")
     nan = float("nan")
-    ind = {n: nan for n in I.INDEX_NAMES}
+    ind = {n: nan for n in I.INDEX_NAMES + I.EPS2_EXTRA_NAMES}
     if step is not None:
         c = step.columns
         ind.update(I.step_indices(c["t"], c["x_pst"]))
-        ind["eps2_step"] = I.eps2(c["t"], c["x_ref"], c["x_pst"])
+        ind.update(I.eps2_columns("step", c["t"], c["x_ref"], c["x_pst"]))
     if eng is not None:
         c = eng.columns
         ind.update(I.engagement_indices(c["t"], c["x_pst"], c["x_ref"]))
-        ind["eps2_engagement"] = I.eps2(c["t"], c["x_ref"], c["x_pst"])
+        ind.update(I.eps2_columns("engagement", c["t"], c["x_ref"], c["x_pst"]))
     out = {n: ind[n] for n in I.INDEX_NAMES}
     out["chi"] = I.chi(out)
     out["spec_pass"] = I.spec_pass(out)
-    out["spec_pass_without_eps2"] = all(v for k, v in out["spec_pass"].items() if not k.startswith("eps2"))
-    # |e| mean in % of X100: the magnitude of the thesis' printed |eps|_2 (docs/control.md)
-    out["mean_abs_error_pct"] = {t: _mean_abs_err(r) for t, r in results.items()}
+    out.update({n: ind[n] for n in I.EPS2_EXTRA_NAMES})  # reported only: not in spec_pass or chi
     act, air, walls = {}, {}, {}
     for t, r in results.items():
         iv, c = r.intervals, r.columns
@@ -155,12 +156,6 @@ def evaluate(results: dict) -> dict:
     return out
 
 
-def _mean_abs_err(r) -> float:
-    c = r.columns
-    T = c["t"][-1] - c["t"][0]
-    return float(100.0 * np.trapezoid(np.abs(c["x_ref"] - c["x_pst"]), c["t"]) / T / X100)
-
-
 def _fmt(v, name: str) -> str:
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return "-"
@@ -173,7 +168,8 @@ def _fmt(v, name: str) -> str:
 
 def table_markdown(evals: dict, title: str = "Table 5.1 reproduced") -> str:
     """Markdown like Table 5.1: per index the weight, the spec, each controller's value (ours,
-    thesis) with pass/fail, then chi, actuations and air."""
+    thesis) with pass/fail, then chi, actuations, air and the two other readings of (5.30)
+    (`indices.EPS2_EXTRA_NAMES`, reported only)."""
     names = [c for c in CONTROLLERS + EXTRA if c in evals]
     head = "| Nr. | index | w | spec | " + " | ".join(f"{c} ours | {c} thesis" for c in names) + " | unit |"
     sep = "|" + "---|" * (4 + 2 * len(names) + 1)
@@ -198,11 +194,13 @@ def table_markdown(evals: dict, title: str = "Table 5.1 reproduced") -> str:
     for c in names:
         airs += [f"{1e3 * evals[c]['air_kg']:.2f}", ""]
     lines.append("| | air (R8) | | | " + " | ".join(airs) + " | g |")
-    mae = []
-    for c in names:
-        m = evals[c]["mean_abs_error_pct"]
-        mae += [f"{m.get('step', float('nan')):.2f} / {m.get('engagement', float('nan')):.2f}", ""]
-    lines.append("| | mean abs error step / engagement | | | " + " | ".join(mae) + " | % |")
+    for form, label in (("printed", "eps2 printed form (5.30), step / engagement"),
+                        ("rms", "eps2 RMS over mean(x_ref), step / engagement")):
+        cells = []
+        for c in names:
+            st, en = (evals[c].get(f"eps2_{form}_{t}", float("nan")) for t in ("step", "engagement"))
+            cells += [f"{_fmt(st, 'eps2')} / {_fmt(en, 'eps2')}", ""]
+        lines.append(f"| | {label} | | | " + " | ".join(cells) + " | % |")
     return "\n".join(lines) + "\n"
 
 
@@ -225,13 +223,14 @@ def summary_markdown(evals: dict) -> str:
 
 
 def table_json(evals: dict) -> dict:
-    """``{controller: {index: value, ..., "chi", "spec_pass": {...}, "actuations", "air_kg"}}``."""
+    """``{controller: {index: value, ..., "chi", "spec_pass": {...}, <EPS2_EXTRA_NAMES>, "actuations",
+    "air_kg", ...}}``; NaN as None."""
     out = {}
     for c, e in evals.items():
         d = {n: (None if not math.isfinite(e[n]) else e[n]) for n in I.INDEX_NAMES}
         d["chi"] = None if not math.isfinite(e["chi"]) else e["chi"]
-        for k in ("spec_pass", "spec_pass_without_eps2", "actuations", "actuations_per_test", "air_kg",
-                  "air_kg_per_test", "mean_abs_error_pct", "timing"):  # fmt: skip
+        d.update({n: (None if not math.isfinite(e.get(n, math.nan)) else e[n]) for n in I.EPS2_EXTRA_NAMES})
+        for k in ("spec_pass", "actuations", "actuations_per_test", "air_kg", "air_kg_per_test", "timing"):
             d[k] = e[k]
         d["plant"] = PLANT[c]
         d["Ts"] = SAMPLE.get(c, 5e-3)
@@ -315,10 +314,8 @@ def load_previous(out_dir, skip=()) -> tuple[dict, dict]:
     for c, d in js.items():
         if c in skip:
             continue
-        e = {n: (float("nan") if d[n] is None else d[n]) for n in I.INDEX_NAMES}
-        e["chi"] = float("nan") if d["chi"] is None else d["chi"]
-        for k in ("spec_pass", "spec_pass_without_eps2", "actuations", "actuations_per_test", "air_kg",
-                  "air_kg_per_test", "mean_abs_error_pct", "timing"):  # fmt: skip
+        e = {n: (float("nan") if d.get(n) is None else d[n]) for n in I.INDEX_NAMES + ("chi",) + I.EPS2_EXTRA_NAMES}
+        for k in ("spec_pass", "actuations", "actuations_per_test", "air_kg", "air_kg_per_test", "timing"):
             e[k] = d[k]
         evals[c] = e
         results[c] = {t: StoredResult(out / f"{c}-{t}.npz") for t in ("step", "engagement") if (out / f"{c}-{t}.npz").exists()}

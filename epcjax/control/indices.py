@@ -1,15 +1,22 @@
 """Performance indices of Section 5.6 (Fig. 5.13, Table 5.1) as MODEL.md 7 defines them.
 
 All functions take sampled signals (numpy or JAX arrays) on a common, increasing time grid and
-return plain floats; crossing instants are interpolated linearly between samples.
+return plain floats; crossing instants are interpolated linearly between samples, integrals are
+trapezoidal over the samples.
 
 * `step_indices`: T0-95%, T100-95%, T0-5%, T100-5% [s], each the mean over the two steps of
   the step test (time from the step until x_pst *first* reaches / falls to the level).
 * `engagement_indices`: T1..T6 [s] (time from the k-th jump until x_pst enters and stays in
   the +/-5 % band around the demanded ramp) and s1..s6 [%] (largest positive error
   x_ref - x_pst during the k-th jump and ramp).
-* `eps2` (5.30): |eps|_2 = 100 sqrt(1/T int ((x_ref - x_pst)/mean(x_ref))^2 dt) [%].
-* `chi` (5.31): 1 / sqrt(sum w_i chi_i^2) with the thesis' weights.
+* `eps2` (5.30): |eps|_2 read as MODEL.md 7 reads it, the mean absolute error in % of X100,
+  100/T int |x_ref - x_pst| dt / X100 [%]. This is the value of the spec entries
+  ``eps2_step`` / ``eps2_engagement``, of `spec_pass` and of `chi`.
+* `eps2_printed`: (5.30) as printed, 100 (1/T) int ((x_ref - x_pst)/mean(x_ref))^2 dt [%], and
+  `eps2_rms`: the RMS over the mean reference, 100 sqrt(1/T int ((x_ref - x_pst)/mean(x_ref))^2
+  dt) [%]. Reported beside eps2 (`EPS2_EXTRA_NAMES`: ``eps2_printed_step``, ``eps2_rms_step``,
+  ``eps2_printed_engagement``, ``eps2_rms_engagement``); neither is a spec entry nor enters chi.
+* `chi` (5.31): 1 / sqrt(sum w_i chi_i^2) with the thesis' weights over the 18 `INDEX_NAMES`.
 * `actuations` (R7) and `air_mass` (R8).
 
 A level that is never reached (or a band never kept) gives NaN: it fails its spec entry and
@@ -30,9 +37,11 @@ ENGAGE_T_NAMES = tuple(f"T{k}" for k in range(1, 7))
 ENGAGE_S_NAMES = tuple(f"s{k}" for k in range(1, 7))
 # Table 5.1's row order (Nr. 1..18).
 INDEX_NAMES = STEP_NAMES + ("eps2_step",) + ENGAGE_T_NAMES + ENGAGE_S_NAMES + ("eps2_engagement",)
+# The other two readings of (5.30), reported beside the spec entries (not in SPEC, WEIGHTS or chi).
+EPS2_EXTRA_NAMES = ("eps2_printed_step", "eps2_rms_step", "eps2_printed_engagement", "eps2_rms_engagement")
 UNITS = {**{n: "s" for n in STEP_NAMES + ENGAGE_T_NAMES}, **{n: "%" for n in ENGAGE_S_NAMES},
-         "eps2_step": "%", "eps2_engagement": "%"}  # fmt: skip
-# (5.31) weights, Section 5.6.1: 1 for the times, 0.75 for the overshoots, 0.01 for |eps|_2.
+         "eps2_step": "%", "eps2_engagement": "%", **{n: "%" for n in EPS2_EXTRA_NAMES}}  # fmt: skip
+# (5.31) weights, Section 5.6.1: 1 for the times, 0.75 for the overshoots, 0.01 for |eps|_2 (`eps2`).
 WEIGHTS = {**{n: 1.0 for n in STEP_NAMES + ENGAGE_T_NAMES}, **{n: 0.75 for n in ENGAGE_S_NAMES},
            "eps2_step": 0.01, "eps2_engagement": 0.01}  # fmt: skip
 # Spec column of Table 5.1 (R2-R5): every index must be <= its entry.
@@ -141,22 +150,76 @@ def engagement_indices(t, x_pst, x_ref, x100: float = X100) -> dict[str, float]:
     return {n: res[n] for n in ENGAGE_T_NAMES + ENGAGE_S_NAMES}
 
 
-def eps2(t, x_ref, x_pst) -> float:
-    """|eps|_2 (5.30) [%]: 100 sqrt(1/T int ((x_ref - x_pst)/mean(x_ref))^2 dt), trapezoidal."""
+def _error_signal(t, x_ref, x_pst, who: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """``(t, x_ref, x_pst, T)`` as float arrays after checking the grid; T = t[-1] - t[0] [s]."""
     t, xr, x = _np(t), _np(x_ref), _np(x_pst)
     if t.ndim != 1 or t.size < 2:
-        raise ValueError(f"eps2 needs a 1-D time grid t with at least 2 samples, got shape {t.shape}")
-    T = t[-1] - t[0]
+        raise ValueError(f"{who} needs a 1-D time grid t with at least 2 samples, got shape {t.shape}")
+    if xr.shape != t.shape or x.shape != t.shape:
+        raise ValueError(f"{who} needs x_ref and x_pst sampled on the time grid t (shape {t.shape}), "
+                         f"got shapes {xr.shape} and {x.shape}")  # fmt: skip
+    T = float(t[-1] - t[0])
     if not T > 0:
-        raise ValueError(f"eps2 needs an increasing time grid: duration T = t[-1] - t[0] must be > 0 s, got {T!r}")
+        raise ValueError(f"{who} needs an increasing time grid: duration T = t[-1] - t[0] must be > 0 s, got {T!r}")
+    if np.any(np.diff(t) < 0):
+        k = int(np.argmax(np.diff(t) < 0))
+        raise ValueError(f"{who} needs a non-decreasing time grid t, "
+                         f"got t[{k}] = {float(t[k])!r} > t[{k + 1}] = {float(t[k + 1])!r}")  # fmt: skip
+    return t, xr, x, T
+
+
+def eps2(t, x_ref, x_pst, x100: float = X100) -> float:
+    """|eps|_2 (5.30) as MODEL.md 7 reads it [%]: the mean absolute tracking error in % of X100,
+
+        eps2 = 100/T int_{t0}^{t0+T} |x_ref - x_pst| dt / X100,  T = t[-1] - t[0],
+
+    trapezoidal over the samples (x_ref, x_pst [m] on the grid t [s]; ``x100`` [m], > 0). The
+    value of the spec entries ``eps2_step`` / ``eps2_engagement`` (<= 6 % / 3 %) and of chi.
+    NaN samples give NaN (a failed spec entry)."""
+    t, xr, x, T = _error_signal(t, x_ref, x_pst, "eps2")
+    x100 = float(x100)
+    if not (np.isfinite(x100) and x100 > 0):
+        raise ValueError(f"eps2 normalises by x100, which must be a finite stroke > 0 m, got {x100!r}")
+    return float(100.0 * np.trapezoid(np.abs(xr - x), t) / T / x100)  # (5.30)
+
+
+def _mean_square_over_mean_ref(t, x_ref, x_pst, who: str) -> float:
+    """(1/T) int ((x_ref - x_pst)/mean(x_ref))^2 dt [-], mean(x_ref) = (1/T) int x_ref dt."""
+    t, xr, x, T = _error_signal(t, x_ref, x_pst, who)
     mean_ref = np.trapezoid(xr, t) / T
     if not (np.isfinite(mean_ref) and mean_ref != 0):
-        raise ValueError(f"eps2 normalises by mean(x_ref), which must be finite and nonzero, got {mean_ref!r}")
-    return float(100.0 * np.sqrt(np.trapezoid(((xr - x) / mean_ref) ** 2, t) / T))
+        raise ValueError(f"{who} normalises by mean(x_ref), which must be finite and nonzero, got {mean_ref!r}")
+    return float(np.trapezoid(((xr - x) / mean_ref) ** 2, t) / T)
+
+
+def eps2_printed(t, x_ref, x_pst) -> float:
+    """(5.30) as printed [%]: 100 (1/T) int ((x_ref - x_pst)/mean(x_ref))^2 dt, trapezoidal.
+
+    Reported beside `eps2` (``eps2_printed_step`` / ``eps2_printed_engagement``); not a spec
+    entry and not in chi. ``mean(x_ref)`` must be finite and nonzero."""
+    return 100.0 * _mean_square_over_mean_ref(t, x_ref, x_pst, "eps2_printed")
+
+
+def eps2_rms(t, x_ref, x_pst) -> float:
+    """RMS error over the mean reference [%]: 100 sqrt(1/T int ((x_ref - x_pst)/mean(x_ref))^2 dt).
+
+    Reported beside `eps2` (``eps2_rms_step`` / ``eps2_rms_engagement``); not a spec entry and
+    not in chi. ``mean(x_ref)`` must be finite and nonzero."""
+    return float(100.0 * np.sqrt(_mean_square_over_mean_ref(t, x_ref, x_pst, "eps2_rms")))
+
+
+def eps2_columns(test: str, t, x_ref, x_pst, x100: float = X100) -> dict[str, float]:
+    """The three readings of (5.30) for one test (``"step"`` or ``"engagement"``) by their column
+    names: ``eps2_<test>`` (`eps2`, the spec entry), ``eps2_printed_<test>``, ``eps2_rms_<test>`` [%]."""
+    if test not in ("step", "engagement"):
+        raise ValueError(f"test must be 'step' or 'engagement', got {test!r}")
+    return {f"eps2_{test}": eps2(t, x_ref, x_pst, x100), f"eps2_printed_{test}": eps2_printed(t, x_ref, x_pst),
+            f"eps2_rms_{test}": eps2_rms(t, x_ref, x_pst)}  # fmt: skip
 
 
 def chi(indices: Mapping[str, float]) -> float:
-    """Capability index (5.31): 1/sqrt(sum w_i chi_i^2), times in s, s_k and |eps|_2 in %."""
+    """Capability index (5.31): 1/sqrt(sum w_i chi_i^2) over the 18 `INDEX_NAMES` (times in s,
+    s_k and |eps|_2 = `eps2` in %); other keys of ``indices`` are ignored."""
     total = sum(WEIGHTS[n] * float(indices[n]) ** 2 for n in INDEX_NAMES)
     return float(1.0 / np.sqrt(total)) if np.isfinite(total) and total > 0 else float("nan")
 
@@ -196,11 +259,13 @@ def air_mass(mass_in) -> float:
 
 def all_indices(step: Mapping[str, np.ndarray], engagement: Mapping[str, np.ndarray],
                 x100: float = X100) -> dict[str, float]:  # fmt: skip
-    """All 18 indices plus chi from the two tests' signals ``{"t", "x_ref", "x_pst"}``."""
+    """The 18 indices (`INDEX_NAMES`), ``chi`` and the `EPS2_EXTRA_NAMES` columns from the two
+    tests' signals ``{"t", "x_ref", "x_pst"}``."""
     ind = step_indices(step["t"], step["x_pst"], x100)
-    ind["eps2_step"] = eps2(step["t"], step["x_ref"], step["x_pst"])
+    ind.update(eps2_columns("step", step["t"], step["x_ref"], step["x_pst"], x100))
     ind.update(engagement_indices(engagement["t"], engagement["x_pst"], engagement["x_ref"], x100))
-    ind["eps2_engagement"] = eps2(engagement["t"], engagement["x_ref"], engagement["x_pst"])
+    ind.update(eps2_columns("engagement", engagement["t"], engagement["x_ref"], engagement["x_pst"], x100))
     out = {n: ind[n] for n in INDEX_NAMES}
     out["chi"] = chi(out)
+    out.update({n: ind[n] for n in EPS2_EXTRA_NAMES})
     return out

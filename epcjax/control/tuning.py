@@ -1,10 +1,10 @@
 """How the tuning values were chosen: vmapped grid searches of the closed loops on M2.
 
 Each candidate runs both test sequences (one vmapped batch per test); candidates are ranked by
-the number of spec entries of Table 5.1 they meet without the two |eps|_2 entries (which no
-controller within the flow limits can meet as (5.30) is written, docs/control.md), then by
-chi. ``python -m epcjax.control.tuning lq|smc|hinf [DIR]`` prints the ranking and writes it to
-``DIR/tuning-<which>.json/.md`` (docs/control.md lists the grids and the results).
+the number of the 18 spec entries of Table 5.1 they meet (`score`; |eps|_2 read as the mean
+absolute error in % of X100, MODEL.md 7), then by chi (5.31).
+``python -m epcjax.control.tuning lq|smc|hinf|smcfull|smc4 [DIR]`` prints the ranking and writes
+it to ``DIR/tuning-<which>.json/.md`` (docs/control.md lists the grids and the results).
 """
 
 from __future__ import annotations
@@ -18,10 +18,9 @@ from . import indices as I
 from .sequences import engagement_test, step_test
 
 
-def score(ind: dict) -> tuple:
-    sp = I.spec_pass(ind)
-    n = sum(v for k, v in sp.items() if not k.startswith("eps2"))
-    return (n, np.nan_to_num(ind["chi"]))
+def score(ind: dict) -> tuple[int, float]:
+    """Ranking key of a candidate's indices: (spec entries met of the 18, chi with NaN as 0)."""
+    return (sum(I.spec_pass(ind).values()), float(np.nan_to_num(ind["chi"])))
 
 
 def evaluate_batch(make_loop, thetas, progress: bool = False) -> list[dict]:
@@ -141,15 +140,15 @@ def write(rows, which: str, out_dir) -> list:
             return float(v) if np.isfinite(v) else None
         return v
 
-    recs = [{"spec_entries_met_without_eps2": int(sc[0]), "chi": clean(float(ind["chi"])), "params": clean(par),
+    recs = [{"spec_entries_met": int(sc[0]), "chi": clean(float(ind["chi"])), "params": clean(par),
              "indices": clean(ind)} for sc, par, ind in rows]  # fmt: skip
     j = write_json(out / f"tuning-{which}.json", {"which": which, "ranking": recs})
     lines = [f"# Tuning grid `{which}` (epcjax.control.tuning, both tests)", "",
-             "| rank | spec entries met (of 16, without eps2) | chi | parameters |", "|---|---|---|---|"]  # fmt: skip
+             "| rank | spec entries met (of 18) | chi | parameters |", "|---|---|---|---|"]  # fmt: skip
     for k, r in enumerate(recs, start=1):
         par = {kk: v for kk, v in r["params"].items() if kk != "K"}
         chi = "-" if r["chi"] is None else f"{r['chi']:.3f}"
-        lines.append(f"| {k} | {r['spec_entries_met_without_eps2']} | {chi} | {par} |")
+        lines.append(f"| {k} | {r['spec_entries_met']} | {chi} | {par} |")
     (out / f"tuning-{which}.md").write_text("\n".join(lines) + "\n")
     return [j, out / f"tuning-{which}.md"]
 

@@ -80,22 +80,56 @@ def test_hinf_rejects_bad_ts_and_order(call, match):
         ([1.0, 1.0], [1e-3, 1e-3], "duration T = t\\[-1\\] - t\\[0\\] must be > 0"),
         ([1.0, 0.5], [1e-3, 1e-3], "must be > 0"),
         ([0.0], [1e-3], "at least 2 samples"),
-        ([0.0, 0.5, 1.0], [0.0, 0.0, 0.0], "mean\\(x_ref\\), which must be finite and nonzero"),
+        ([0.0, 1.0, 0.5, 2.0], [1e-3] * 4, "non-decreasing time grid t, got t\\[1\\] = 1.0 > t\\[2\\] = 0.5"),
     ],
 )
-def test_eps2_rejects_degenerate_input(t, xr, match):
-    from epcjax.control.indices import eps2
+@pytest.mark.parametrize("name", ["eps2", "eps2_printed", "eps2_rms"])
+def test_eps2_rejects_degenerate_input(t, xr, match, name):
+    from epcjax.control import indices
 
     with pytest.raises(ValueError, match=match):
-        eps2(np.asarray(t), np.asarray(xr), np.zeros(len(t)))
+        getattr(indices, name)(np.asarray(t), np.asarray(xr), np.zeros(len(t)))
+
+
+@pytest.mark.parametrize("name", ["eps2_printed", "eps2_rms"])
+def test_mean_reference_forms_reject_a_zero_mean_reference(name):
+    """The printed and RMS forms divide by mean(x_ref); eps2 (by X100) does not."""
+    from epcjax.control import indices
+
+    t, xr = np.array([0.0, 0.5, 1.0]), np.zeros(3)
+    with pytest.raises(ValueError, match=f"{name} normalises by mean\\(x_ref\\), which must be finite and nonzero"):
+        getattr(indices, name)(t, xr, np.full(3, 1e-3))
+    assert indices.eps2(t, xr, np.full(3, 1e-3)) == pytest.approx(10.0)
+
+
+@pytest.mark.parametrize("x100", [0.0, -1e-2, float("nan"), float("inf")])
+def test_eps2_rejects_bad_x100(x100):
+    from epcjax.control.indices import eps2
+
+    with pytest.raises(ValueError, match=f"x100, which must be a finite stroke > 0 m, got {x100!r}"):
+        eps2(np.array([0.0, 1.0]), np.full(2, 1e-3), np.zeros(2), x100=x100)
+
+
+def test_eps2_rejects_signals_off_the_grid():
+    from epcjax.control import indices
+
+    t = np.linspace(0.0, 1.0, 11)
+    with pytest.raises(ValueError, match=r"on the time grid t \(shape \(11,\)\), got shapes \(11,\) and \(10,\)"):
+        indices.eps2(t, np.full(11, 2e-3), np.zeros(10))
+    with pytest.raises(ValueError, match="1-D time grid t"):
+        indices.eps2_rms(t.reshape(1, -1), np.full((1, 11), 2e-3), np.zeros((1, 11)))
+    with pytest.raises(ValueError, match="test must be 'step' or 'engagement', got 'ramp'"):
+        indices.eps2_columns("ramp", t, np.full(11, 2e-3), np.zeros(11))
 
 
 def test_eps2_still_computes():
-    from epcjax.control.indices import eps2
+    from epcjax.control.indices import eps2, eps2_printed, eps2_rms
 
     t = np.linspace(0.0, 1.0, 11)
     assert eps2(t, np.full(11, 2e-3), np.full(11, 2e-3)) == 0.0
-    assert eps2(t, np.full(11, 2e-3), np.full(11, 1e-3)) == pytest.approx(50.0)
+    assert eps2(t, np.full(11, 2e-3), np.full(11, 1e-3)) == pytest.approx(10.0)  # 1 mm of X100 = 10 mm
+    assert eps2_rms(t, np.full(11, 2e-3), np.full(11, 1e-3)) == pytest.approx(50.0)  # 1 mm of mean 2 mm
+    assert eps2_printed(t, np.full(11, 2e-3), np.full(11, 1e-3)) == pytest.approx(25.0)
 
 
 @pytest.mark.parametrize(

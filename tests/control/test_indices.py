@@ -84,13 +84,19 @@ def test_engagement_settling_and_overshoot_known():
 
 
 def test_eps2_known_value():
+    """|eps|_2 (5.30) is the mean absolute error in % of X100 (MODEL.md 7); the printed form and
+    the RMS over the mean reference are the other two readings, by their closed forms."""
     t = np.linspace(0.0, 2.0, 20001)
     xr = np.full_like(t, 0.8 * X100)
-    x = xr * 0.9  # 10 % error of the (constant) mean
-    assert I.eps2(t, xr, x) == pytest.approx(10.0, rel=1e-9)
-    # half the time 20 % error: sqrt(0.5) * 20
+    x = xr * 0.9  # constant error 0.08 X100 = 10 % of the (constant) mean reference
+    assert I.eps2(t, xr, x) == pytest.approx(8.0, rel=1e-12)  # 100 e / X100
+    assert I.eps2_rms(t, xr, x) == pytest.approx(10.0, rel=1e-12)  # 100 e / mean(x_ref)
+    assert I.eps2_printed(t, xr, x) == pytest.approx(1.0, rel=1e-12)  # 100 (e / mean(x_ref))^2
+    # half the time a 20 % error of the mean (0.16 X100), then none (the jump within one sample)
     x2 = np.where(t < 1.0, xr * 0.8, xr)
-    assert I.eps2(t, xr, x2) == pytest.approx(20.0 * math.sqrt(0.5), rel=1e-3)
+    assert I.eps2(t, xr, x2) == pytest.approx(0.5 * 16.0, rel=1e-3)
+    assert I.eps2_rms(t, xr, x2) == pytest.approx(20.0 * math.sqrt(0.5), rel=1e-3)
+    assert I.eps2_printed(t, xr, x2) == pytest.approx(0.5 * 4.0, rel=1e-3)
 
 
 def test_chi_of_the_spec_column_is_016():
