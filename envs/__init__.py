@@ -12,7 +12,8 @@ Importing ``envs`` registers (Gymnasium 1.x has no entry-point plugins):
 
 ``gymnasium.make("envs:epcjax/ClutchM1-v0")`` imports this package itself;
 ``gymnasium.make_vec(id, num_envs=N, vectorization_mode="vector_entry_point")`` returns the
-vmapped `ClutchVectorEnv`. The functional core (`envs.core.ClutchCore`: pure ``reset``/``step``)
+vmapped `ClutchVectorEnv` (Gymnasium's default NEXT_STEP auto-reset; ``autoreset_mode="same_step"``
+for SAME_STEP). The functional core (`envs.core.ClutchCore`: pure ``reset``/``step``)
 is what fast training uses; `envs.gymnax_adapter` wraps it for rejax. One module per concern:
 `envs.base` (step = transition + auto-reset), `envs.actions`, `envs.observations`,
 `envs.rewards`, `envs.randomisation`, `envs.params`.

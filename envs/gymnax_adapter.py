@@ -3,8 +3,11 @@
 ``env, params = make_gymnax("epcjax/ClutchM1-v0", action="signed")`` gives a
 `gymnax.environments.environment.Environment` whose ``step(key, state, action, params)`` returns
 gymnax 0.0.9's 5-tuple ``(obs, state, reward, done, info)`` with ``done = terminated |
-truncated`` and the core's same-step auto-reset (``info`` keeps ``terminated``, ``truncated``
-and ``final_obs``). gymnax is imported only here (the ``rl`` extra).
+truncated`` and the core's same-step auto-reset. ``info`` keeps the two flags apart
+(``info["terminated"]``, ``info["truncated"]``) and the ending episode's last observation
+(``info["final_obs"]``; ``obs`` is then the next episode's first): what a learner needs to
+bootstrap a time-limit end instead of treating it as terminal (`training.timelimit_ppo`).
+gymnax is imported only here (the ``rl`` extra).
 """
 
 from __future__ import annotations

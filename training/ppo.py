@@ -2,9 +2,12 @@
 
 rejax's PPO (`rejax.PPO`: clipped surrogate, GAE, minibatch epochs, observation and reward
 normalisation) runs fully jitted on `envs.gymnax_adapter.GymnaxClutch`, i.e. on
-``jax.vmap(ClutchCore.step)``. `train_ppo` runs it in jitted chunks of ``chunk_steps`` env steps
-(one compilation, reused) so that the host can show a progress bar, write a CSV log row, run a
-deterministic evaluation and save a checkpoint after every chunk.
+``jax.vmap(ClutchCore.step)``; by default as `training.timelimit_ppo.TimeLimitPPO`, which
+bootstraps the value target of a time-limit (truncated) transition from the value of the
+episode's last observation instead of treating it as terminal (``bootstrap_truncated=False``:
+rejax's PPO as it is, every episode end terminal). `train_ppo` runs it in jitted chunks of
+``chunk_steps`` env steps (one compilation, reused) so that the host can show a progress bar,
+write a CSV log row, run a deterministic evaluation and save a checkpoint after every chunk.
 
 Evaluation after each chunk: the deterministic policy (the Gaussian's mean, clipped) on
 ``eval_episodes`` held-out episodes of the training family (fixed seeds), mean return
@@ -54,7 +57,7 @@ def _deterministic_act(algo, ts):
 def train_ppo(env_id: str = "epcjax/ClutchM1-v0", out_dir=None, total_timesteps: int = 1_000_000,
               chunk_steps: int | None = None, seed: int = 0, env_kwargs: dict | None = None,
               eval_episodes: int = 8, hidden=(64, 64), activation: str = "tanh", progress: bool = True,
-              fast_compile: bool = False, **ppo_kw) -> dict:  # fmt: skip
+              fast_compile: bool = False, bootstrap_truncated: bool = True, **ppo_kw) -> dict:  # fmt: skip
     """Train PPO; returns ``{"policy", "log", "wall_s", "compile_s", ...}`` and, with
     ``out_dir``, writes ``log.csv``, ``checkpoint/`` (last), ``best/`` (best evaluation) and
     ``train.json``.
@@ -63,7 +66,9 @@ def train_ppo(env_id: str = "epcjax/ClutchM1-v0", out_dir=None, total_timesteps:
     iterations) must be integers >= 1 (ValueError otherwise); ``chunk_steps`` is rounded down to
     a whole number (at least one) of iterations of ``num_envs * num_steps`` steps, and the run
     to a whole number of chunks (``meta["total_timesteps"]``). ``fast_compile`` compiles the
-    chunk with XLA's backend optimisation off (`envs.jit.FAST_COMPILE_OPTIONS`; for short runs)."""
+    chunk with XLA's backend optimisation off (`envs.jit.FAST_COMPILE_OPTIONS`; for short runs).
+    ``bootstrap_truncated``: `training.timelimit_ppo.TimeLimitPPO` (True) or `rejax.PPO`
+    (False: ``done = terminated | truncated`` ends every value target)."""
     cfg = dict(PPO_DEFAULTS)
     cfg.update(ppo_kw)
     check_int("total_timesteps", total_timesteps, 1)
@@ -80,6 +85,7 @@ def train_ppo(env_id: str = "epcjax/ClutchM1-v0", out_dir=None, total_timesteps:
     from envs.gymnax_adapter import make_gymnax
 
     from .policy import from_rejax_ppo, save
+    from .timelimit_ppo import TimeLimitPPO
 
     model = env_id.lower().split("clutch")[-1][:2] if "clutch" in env_id.lower() else env_id.lower()
     env_kwargs = train_config(model) if env_kwargs is None else dict(env_kwargs)
@@ -91,9 +97,10 @@ def train_ppo(env_id: str = "epcjax/ClutchM1-v0", out_dir=None, total_timesteps:
     max_steps = int(np.asarray(params.max_steps))
     eval_params = params.replace(length_jitter=0)
 
-    algo = PPO.create(env=env, env_params=params, total_timesteps=chunk_steps, eval_freq=chunk_steps,
-                      skip_initial_evaluation=True, agent_kwargs={"hidden_layer_sizes": tuple(hidden),
-                                                                  "activation": activation}, **cfg)  # fmt: skip
+    algo_cls = TimeLimitPPO if bootstrap_truncated else PPO
+    algo = algo_cls.create(env=env, env_params=params, total_timesteps=chunk_steps, eval_freq=chunk_steps,
+                           skip_initial_evaluation=True, agent_kwargs={"hidden_layer_sizes": tuple(hidden),
+                                                                       "activation": activation}, **cfg)  # fmt: skip
     eval_key = jax.random.PRNGKey(10_000 + seed)
 
     def eval_cb(a, ts, rng):
@@ -108,13 +115,15 @@ def train_ppo(env_id: str = "epcjax/ClutchM1-v0", out_dir=None, total_timesteps:
     train = jit(lambda ts: algo.train(train_state=ts), fast_compile=fast_compile)
     # strong (not weak) dtypes, float64 running statistics: train() returns the same types, so
     # the chunks share one compilation
-    ts = _float64_rms(_strong(algo.init_state(jax.random.PRNGKey(seed))))
+    # jitted: the eager init (the vmapped env reset op by op) takes longer than compiling it
+    ts = _float64_rms(_strong(jit(algo.init_state, fast_compile=True)(jax.random.PRNGKey(seed))))
     out = Path(out_dir) if out_dir is not None else None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
     log = []
     meta = {"algo": "ppo", "library": "rejax", "env_id": env_id, "env_kwargs": jsonable(env_kwargs), "seed": seed,
-            "ppo": cfg, "hidden": list(hidden), "activation": activation, "total_timesteps": n_chunks * chunk_steps}  # fmt: skip
+            "ppo": cfg, "bootstrap_truncated": bool(bootstrap_truncated), "hidden": list(hidden),
+            "activation": activation, "total_timesteps": n_chunks * chunk_steps}  # fmt: skip
     best = -np.inf
     start = time.perf_counter()
     compile_s = None
