@@ -19,17 +19,41 @@ WIDE = StepControl(save_window=64)  # no save-window cap in the fused loop: the 
 @pytest.mark.parametrize("name,t1", [("m2", 0.3), ("m1", 0.3), ("m0", 0.1)])
 def test_diffeqsolve_path_takes_the_fused_loops_steps(name, t1):
     """The same method and controller in both loops: identical step sequences (accepted and
-    rejected counts) and trajectories equal to round-off amplified over the solve. Measured
-    max scaled differences: M2 4.3e-10, M1 2.4e-10, M0 1.3e-10 (clutching, rtol = atol = 1e-6)."""
+    rejected counts), and trajectories that agree to the round-off floor of the solve itself.
+
+    The floor is measured, not assumed: the fused loop run again from initial states one ulp
+    away (each nonzero component, up and down) moves by as much as the two loops differ, because
+    the two loops are different compiled programs whose results differ in the last bits from the
+    first step on, and the solve amplifies any last-bit difference by the same factor (measured,
+    rtol = atol = 1e-6, clutching: M2 3.0e-10 / 8.6e-10 for one ulp of p_ch, the loops 4.3e-10;
+    M1 1.2e-10 / 1.7e-10, the loops 1.5e-10; M0 0.97e-10 to 1.7e-10, the loops 1.0e-10). A
+    different input, stage time or step in either loop would differ by orders of magnitude more."""
     m = epcjax.make_model(name)
-    fused = epcjax.simulate(m, "clutching", t1=t1, n_save=41, config=epcjax.SolverConfig(step_control=WIDE))
-    cfg = epcjax.SolverConfig(step_control=WIDE, adjoint="direct")  # the direct adjoint is diffrax's
-    other = epcjax.simulate(m, "clutching", t1=t1, n_save=41, config=cfg)
+    setup = epcjax.get_scenario("clutching").setup(name)
+
+    def run(y0, config):
+        return epcjax.solve(m, setup.inputs, y0, t1, t0=setup.t0, n_save=41, config=config)
+
+    fused_cfg = epcjax.SolverConfig(step_control=WIDE)
+    fused = run(setup.y0, fused_cfg)
+    other = run(setup.y0, epcjax.SolverConfig(step_control=WIDE, adjoint="direct"))  # the direct adjoint is diffrax's
     assert (fused.path, other.path) == ("fused", "diffeqsolve")
     assert int(fused.num_accepted) == int(other.num_accepted) and int(fused.num_rejected) == int(other.num_rejected)
     assert int(fused.num_steps) > 50  # a real solve, not a few steps
-    err = np.max(np.abs(np.asarray(fused.y - other.y) / m.state_scale))
-    assert err < 1e-9, err
+
+    def scaled(a, b):
+        return float(np.max(np.abs(np.asarray(a.y - b.y)) / m.state_scale))
+
+    y0 = np.asarray(setup.y0, dtype=float)
+    floor = 0.0
+    for i in np.flatnonzero(y0):
+        for direction in (np.inf, -np.inf):
+            nudged = y0.copy()
+            nudged[i] = np.nextafter(nudged[i], direction)
+            floor = max(floor, scaled(run(jnp.asarray(nudged), fused_cfg), fused))
+    err = scaled(fused, other)
+    assert 0.0 < floor < 1e-9, floor  # a real round-off floor, far below the tolerance
+    assert err <= 2.0 * floor, (err, floor)
 
 
 def _m2_setup():
