@@ -4,7 +4,7 @@
 
 Runs, one after another in fresh processes (so that no two compete for the CPU): bench/solve.py
 (if present), work_precision.py, throughput.py, gradients.py, compile_time.py, m0_env_bound.py,
-split_scheme.py, rosenbrock_paths.py, regression.py; each writes
+split_scheme.py, rosenbrock_paths.py, regression.py, sweep_cluster.py; each writes
 bench/results/<name>.json and .md. Then SUMMARY.md: the machine, the key numbers (medians,
 ratios) and each target of the issue marked met or not met. The default is a reduced form
 sized for the shared 2-core machine (M0 work precision on 1e-4..1e-8 with five methods, M0
@@ -41,7 +41,8 @@ BENCHES = {
     "m0_env_bound": ["--batch", "1024", "--steps", "10", "--iters", "50", "--rounds", "3"],
     "split_scheme": ["--batch", "1024", "--rounds", "3"],
     "rosenbrock_paths": ["--rounds", "5"],
-    "regression": ["--rounds", "3", "--repeats", "5"],
+    "regression": ["--rounds", "6"],
+    "sweep_cluster": [],
 }
 FULL = {name: [] for name in BENCHES}
 QUICK = {
@@ -53,7 +54,8 @@ QUICK = {
     "m0_env_bound": ["--batch", "64", "--steps", "3", "--iters", "20", "--rounds", "2"],
     "split_scheme": ["--batch", "64", "--rounds", "2", "--rollout-batch", "8", "--rollout-steps", "5"],
     "rosenbrock_paths": ["--rounds", "2", "--t1", "0.1"],
-    "regression": ["--rounds", "1", "--repeats", "2"],
+    "regression": ["--rounds", "1", "--repeats", "2", "--min-seconds", "0.2"],
+    "sweep_cluster": ["--quick"],
 }
 
 
@@ -79,9 +81,9 @@ def _fmt(v, nd=3):
 
 
 def summary(runs: list[dict]) -> str:
-    wp, tp, gr, ct, sv, eb, ss, rp, rg = (_load(n) for n in ("work_precision", "throughput", "gradients", "compile_time",
-                                                             "solve", "m0_env_bound", "split_scheme", "rosenbrock_paths",
-                                                             "regression"))
+    wp, tp, gr, ct, sv, eb, ss, rp, rg, sc = (_load(n) for n in ("work_precision", "throughput", "gradients",
+                                                                 "compile_time", "solve", "m0_env_bound", "split_scheme",
+                                                                 "rosenbrock_paths", "regression", "sweep_cluster"))
     mach = next((d["machine"] for d in (wp, tp, gr, ct, sv) if d), {})
     L = ["# Benchmark summary", "",
          f"Machine: {mach.get('cpu')}, {mach.get('cores')} cores **shared with other engineers' jobs** (1-min load "
@@ -241,14 +243,29 @@ def summary(runs: list[dict]) -> str:
                      f"{r['diffeqsolve_us_per_step']:.1f} | {r['ratio']:.2f} |")
         L.append("")
     if rg:
+        cpu_rows = rg.get("cpu_rows", rg["rows"])
+        ins = rg.get("instruction_rows") or [None] * len(cpu_rows)
         L += [f"## This version against {rg['base']}, side by side (`regression.json`)", "",
-              "| row | base [s] | new [s] | new / base |", "|---|---|---|---|"]
-        for r in rg["rows"]:
-            L.append(f"| {r['row']} | {r['base_s']:.4f} | {r['new_s']:.4f} | {r['ratio']:.3f} |")
+              "| row | base CPU [s] | new CPU [s] | new / base (instructions) | new / base (CPU) |",
+              "|---|---|---|---|---|"]  # fmt: skip
+        for r, i in zip(cpu_rows, ins):
+            L.append(f"| {r['row']} | {r['base_s']:.4f} | {r['new_s']:.4f} | "
+                     f"{'n/a' if i is None else format(i['ratio'], '.3f')} | {r['ratio']:.3f} |")
         L.append("")
         worst = max(rg["rows"], key=lambda r: r["ratio"])
-        targets.append((f"no row slower than {rg['base']} by more than 5 % (side by side)",
+        what = "instructions" if rg.get("instruction_rows") else "CPU time"
+        targets.append((f"no row slower than {rg['base']} by more than 5 % (side by side, {what})",
                         f"worst: {worst['row']} {worst['ratio']:.3f}x", worst["ratio"] <= 1.05))
+    if sc:
+        L += [f"## Sweeps on a local Dask cluster of {sc['workers']} workers (`sweep_cluster.json`)", "",
+              "| model | members (horizon) | in process warm [s] | cluster warm [s] | in process / cluster | "
+              "worker first chunk, no cache / cache [s] | bit for bit |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+        for r in sc["rows"]:
+            L.append(f"| {r['model'].upper()} | {r['members']} (0-{r['horizon_s']:g} s) | {r['in_process_warm_s']:.2f} | "
+                     f"{r['cluster_warm_s']:.2f} | "
+                     f"{r['ratio_warm']:.2f} | {r['first_chunk_no_cache_s']:.1f} / {r['first_chunk_cache_s']:.1f} | "
+                     f"{r['equal_bit_for_bit']} |")  # fmt: skip
+        L += ["", f"Scheduler overhead {1e3 * sc['scheduler_s_per_task']:.1f} ms per task.", ""]
     # compile
     if ct:
         L += ["## Compile time (`compile_time.json`)", "", "| entry point | first call [s] | compile estimate [s] |", "|---|---|---|"]

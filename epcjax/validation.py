@@ -29,7 +29,7 @@ def _as_array(value):
 
 
 def _fmt(v: np.ndarray) -> str:
-    return repr(float(v)) if v.size == 1 else np.array2string(v, threshold=8)
+    return repr(float(v.reshape(-1)[0])) if v.size == 1 else np.array2string(v, threshold=8)
 
 
 def check_finite(owner: str, name: str, value) -> None:

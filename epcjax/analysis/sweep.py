@@ -2,34 +2,39 @@
 
 ``sweep(model, scenario, grid={"V_d": [...], "p_amb": [...]})`` solves the scenario for every
 point of the grid (or for every member of a list, ``members=[{"A_pst": ..}, ...]``) with
-``jax.vmap`` over the parameter vector, in chunks of ``chunk_size`` members that bound memory.
-Each chunk is sharded across ``devices`` (default: all of ``jax.devices()``) with a
-`jax.sharding.NamedSharding` on its batch axis, so the same code fills every GPU of a machine, or
-every host under ``jax.distributed`` (each process builds the same global chunk with
-``jax.make_array_from_callback``, the results are gathered with ``process_allgather``, and
-process 0 writes the files).
+``jax.vmap`` over the parameter vector, in chunks of at most ``chunk_size`` members that bound
+memory. A chunk is a rectangular block of the grid (filled from the last axis) or a run of the
+member list; in process, each chunk is sharded across ``devices`` (default: all of
+``jax.devices()``) with a `jax.sharding.NamedSharding` on its batch axis, so the same code fills
+every GPU of a machine. With ``client=`` (a `distributed.Client` or a scheduler address) the
+chunks are Dask tasks instead, one per chunk, each solved by a worker on its own devices: that
+is how a sweep runs on more than one machine.
 
-No work is lost: with ``out=DIR`` every finished chunk goes to ``DIR/chunks/chunk-XXXXX.npz``
-(written atomically) as soon as it is done, and a rerun with the same arguments (checked by a
-key over the model, the scenario, the members, the grid and the solver settings) loads those
-chunks and solves only the rest. A member whose solve fails is recorded with diffrax's result
-code and message (or ``"non-finite state"``) instead of aborting the sweep.
+No work is lost: with ``out=PATH`` the results go to a Zarr store at PATH (the default format)
+one chunk at a time as the chunks finish, and a per-chunk ``chunk_done`` flag, set after the
+chunk's arrays, makes the store the resume state: a rerun with the same arguments (checked by a
+key over the model, the scenario, the members, the horizon, the solver settings and the
+chunking) solves only the chunks not done; a store of another sweep is refused with a message
+naming what differs. ``format="npz"`` keeps the older layout (``PATH/chunks/chunk-XXXXX.npz``
+written atomically, ``manifest.json``, ``sweep.npz`` + ``sweep.json``). A member whose solve
+fails is recorded with diffrax's result code and message (or ``"non-finite state"``) instead of
+aborting the sweep.
 
 Results are labelled: `SweepResult` holds ``y`` with shape ``(*grid_shape, n_t, n_states)`` and
-the grid axes named by the parameter symbols (or ``"member"`` for a list), and saves itself as
-``sweep.npz`` + ``sweep.json``.
+the grid axes named by the parameter symbols (or ``"member"`` for a list); `SweepResult.to_xarray`
+is the same as an `xarray.Dataset` (one variable per state, with units), which `to_netcdf` and
+`to_mat` export; `load` reads a store, a netCDF file or the NPZ layout back.
 
-A vmapped adaptive solve runs as many steps as its slowest member. ``sort_by=NAME`` orders the
-members by that parameter before chunking (results come back in grid order), so members of
-similar stiffness share a chunk.
+A vmapped adaptive solve runs as many steps as its slowest member. ``sort_by=NAME`` groups
+members of similar NAME into chunks (a list of members is laid out sorted by NAME; a grid is
+chunked in blocks that span as few values of NAME as possible, in ascending NAME), so that
+members of similar stiffness share a chunk; results come back in grid (or list) order.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
-import os
+import math
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -39,10 +44,20 @@ import numpy as np
 
 from .. import params as P
 from ..models.base import PlantModel
-from .sensitivity import plain_batch, check_names, make_problem
-from ..solvers import SolverConfig, result_message
+from ..solvers import SolverConfig
+from ._sweep_dask import ChunkJob, connect, local_cluster, run_on_client
+from ._sweep_plan import Layout, Settings, block_shape, chunk_regions, make_layout, make_settings, solve_chunk
+from ._sweep_plan import enable_compile_cache
+from ._sweep_store import StoreMismatchError, ZarrStore, dataset, fields_from_dataset, fields_from_npz, format_of
+from ._sweep_store import open_store, store_attrs, write_mat, write_netcdf
+from .sensitivity import check_names, make_problem
 
-MANIFEST = "manifest.json"
+__all__ = ["SweepResult", "sweep", "load", "grid_from_spec", "validate_members", "parameter_matrix", "check_out",
+           "connect", "local_cluster", "StoreMismatchError"]
+FORMATS = ("zarr", "npz")
+META_KEYS = ("model", "scenario", "t0", "t1", "n_save", "solver", "rtol", "atol", "devices", "chunk", "block",
+             "n_chunks", "chunks_loaded", "chunks_computed", "solve_wall_s", "wall_s", "output_devices", "key",
+             "sort_by", "format", "scheduler", "workers", "settings")  # fmt: skip
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,7 +71,9 @@ class SweepResult:
         t: output times [s], (n_t,); y: states (*shape, n_t, n_states) [SI]; state_names.
         result_code, t_reached [s], num_steps: per member, shape (*shape).
         reason: per member, "" on success, else why the solve failed.
-        meta: model, scenario, timings, chunk bookkeeping.
+        meta: model, scenario, solver settings, timings, chunk bookkeeping (``chunks_computed``
+            solved by this call, ``chunks_loaded`` found done in the store), ``settings`` (what
+            the key is made of).
     """
 
     axes: tuple[str, ...]
@@ -107,6 +124,49 @@ class SweepResult:
         tup = tuple(idx)
         return {"t": self.t, "y": self.y[tup], "result_code": self.result_code[tup], "reason": self.reason[tup]}
 
+    def _layout(self) -> Layout:
+        lam = self.lam.reshape(-1, len(self.names))
+        if self.axes == ("member",):
+            pos = np.arange(lam.shape[0])
+            return Layout(self.names, self.axes, {"member": pos}, self.shape, lam, pos)
+        return Layout(self.names, self.axes, dict(self.coords), self.shape, lam, None)
+
+    def to_xarray(self):
+        """The sweep as an `xarray.Dataset`: one variable per state (dims (*axes, "t"), ``units``),
+        ``result_code``, ``reason``, ``num_steps``, ``t_reached`` [s] per member; coordinates: the
+        grid axes' values (or ``member`` with the swept values along it) and ``t`` [s], with units;
+        attributes: model, scenario, solver settings, epcjax version, key."""
+        meta = self.meta
+        if "settings" in meta:
+            attrs = store_attrs(self.axes, self.names, self.state_names, Settings(meta["settings"]))
+        else:  # read from files written without the settings
+            from .. import __version__
+
+            attrs = {k: meta[k] for k in ("model", "scenario", "t0", "t1", "n_save", "solver", "rtol", "atol", "key")
+                     if k in meta}  # fmt: skip
+            attrs.update(epcjax_version=__version__, axes=" ".join(self.axes), swept=" ".join(self.names),
+                         state_names=" ".join(self.state_names), sort_by=meta.get("sort_by") or "")  # fmt: skip
+        arrays = {"y": self.y, "result_code": self.result_code, "reason": self.reason, "num_steps": self.num_steps,
+                  "t_reached": self.t_reached}  # fmt: skip
+        return dataset(self._layout(), self.state_names, self.t, arrays, attrs)
+
+    @classmethod
+    def from_xarray(cls, ds, meta: dict | None = None) -> "SweepResult":
+        """The inverse of `to_xarray` (a dataset read from a store or a netCDF file); ``meta``
+        adds to the meta read from its attributes."""
+        fields = fields_from_dataset(ds, META_KEYS)
+        fields["meta"].update(meta or {})
+        return cls(**fields)
+
+    def to_netcdf(self, path: str | Path) -> Path:
+        """`to_xarray` as a netCDF-3 file (scipy's writer; integers as int32). Returns the path."""
+        return write_netcdf(self.to_xarray(), path)
+
+    def to_mat(self, path: str | Path) -> Path:
+        """`to_xarray` as a MATLAB ``.mat`` file (scipy.io.savemat): one variable per state,
+        per-member result and coordinate, plus the structs ``dims``, ``units`` and ``attrs``."""
+        return write_mat(self.to_xarray(), path)
+
     def save(self, out: str | Path) -> list[Path]:
         """``out/sweep.npz`` (arrays, axes and coordinates) and ``out/sweep.json`` (labels, failures)."""
         from ..io import write_json
@@ -118,39 +178,25 @@ class SweepResult:
                  num_steps=self.num_steps, reason=self.reason.astype(str), axes=np.asarray(self.axes),
                  names=np.asarray(self.names), state_names=np.asarray(self.state_names),
                  **{f"coord_{a}": np.asarray(v) for a, v in self.coords.items()})  # fmt: skip
-        summary = {"axes": list(self.axes), "shape": list(self.shape), "names": list(self.names),
-                   "coords": {a: np.asarray(v).tolist() for a, v in self.coords.items()},
-                   "state_names": list(self.state_names), "y_dims": list(self.axes) + ["t", "state"],
-                   "n_members": int(self.result_code.size), "n_failed": int((~self.ok).sum()),
-                   "failed": self.failed(), **self.meta}  # fmt: skip
-        return [npz, write_json(out / "sweep.json", summary)]
+        return [npz, write_json(out / "sweep.json", self.summary())]
+
+    def summary(self) -> dict:
+        """Labels, failures and meta as JSON-able values (what ``sweep.json`` holds)."""
+        return {"axes": list(self.axes), "shape": list(self.shape), "names": list(self.names),
+                "coords": {a: np.asarray(v).tolist() for a, v in self.coords.items()},
+                "state_names": list(self.state_names), "y_dims": list(self.axes) + ["t", "state"],
+                "n_members": int(self.result_code.size), "n_failed": int((~self.ok).sum()),
+                "failed": self.failed(), **self.meta}  # fmt: skip
 
 
-def _members_matrix(grid, members, names_hint=None):
-    """(names, axes, coords, shape, lam_flat (N, p))."""
-    if (grid is None) == (members is None):
-        raise ValueError("give exactly one of grid= (axis name -> values) or members= (list of dicts)")
-    if grid is not None:
-        names = check_names(list(grid))
-        vals = []
-        for n in names:
-            v = np.atleast_1d(np.asarray(grid[n], dtype=float))
-            if v.ndim != 1 or v.size == 0:
-                raise ValueError(f"grid axis {n!r} needs a non-empty 1-d list of values, got shape {v.shape}")
-            vals.append(v)
-        shape = tuple(v.size for v in vals)
-        mesh = np.meshgrid(*vals, indexing="ij")
-        lam = np.stack([m.reshape(-1) for m in mesh], axis=-1)
-        return names, names, dict(zip(names, vals)), shape, lam
-    members = list(members)
-    if not members:
-        raise ValueError("members= is empty")
-    names = check_names(list(members[0]))
-    for k, m in enumerate(members):
-        if set(m) != set(names):
-            raise ValueError(f"member {k} sets {sorted(m)}, but member 0 sets {sorted(names)}")
-    lam = np.asarray([[float(m[n]) for n in names] for m in members], dtype=float)
-    return names, ("member",), {"member": np.arange(len(members))}, (len(members),), lam
+def parameter_matrix(grid: Mapping[str, Sequence[float]] | None = None,
+                     members: Sequence[Mapping[str, float]] | None = None) -> tuple[tuple[str, ...], np.ndarray]:  # fmt: skip
+    """``(names, lam)`` of a grid (lam in its C order) or a member list: lam (N, p) [SI].
+
+    Raises like `sweep`: ``ValueError`` for an empty axis, a non-numeric or non-finite value,
+    members that set different names; ``KeyError`` for an unknown symbol."""
+    layout = make_layout(grid, members)
+    return layout.names, layout.lam
 
 
 def validate_members(model: PlantModel, names, lam) -> None:
@@ -159,7 +205,7 @@ def validate_members(model: PlantModel, names, lam) -> None:
     try:
         P.replace(model.params, **{n: lam[:, k] for k, n in enumerate(names)})
         return
-    except ValueError:
+    except ValueError:  # the search below names the first bad member
         pass
     for k in range(lam.shape[0]):
         try:
@@ -167,46 +213,6 @@ def validate_members(model: PlantModel, names, lam) -> None:
         except ValueError as err:
             vals = ", ".join(f"{n}={lam[k, j]:.6g}" for j, n in enumerate(names))
             raise ValueError(f"sweep member {k} ({vals}) is invalid: {err}") from None
-
-
-def _key(model, scenario, names, lam, t0, t1, n_save, config, chunk, order) -> str:
-    h = hashlib.sha256()
-    for leaf in jax.tree_util.tree_leaves((model, config)):
-        h.update(np.asarray(leaf).tobytes())
-    h.update(str(jax.tree_util.tree_structure((model, config))).encode())
-    h.update(json.dumps([model.name, scenario, list(names), t0, t1, n_save, chunk]).encode())
-    h.update(np.ascontiguousarray(lam).tobytes())
-    h.update(np.ascontiguousarray(order).tobytes())
-    return h.hexdigest()[:32]
-
-
-def _reasons(codes: np.ndarray, y: np.ndarray) -> np.ndarray:
-    out = np.full(codes.shape, "", dtype=object)
-    for k in range(codes.size):
-        if codes[k] != 0:
-            out[k] = f"diffrax result {int(codes[k])}: {result_message(int(codes[k])).splitlines()[0]}"
-        elif not np.all(np.isfinite(y[k])):
-            out[k] = "non-finite state"
-    return out
-
-
-def _atomic_savez(path: Path, **arrays) -> None:
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
-
-
-def _global_batch(lam_chunk: np.ndarray, sharding):
-    """The chunk as one global array sharded on its batch axis (single- or multi-process)."""
-    return jax.make_array_from_callback(lam_chunk.shape, sharding, lambda index: lam_chunk[index])
-
-
-def _gather(x) -> np.ndarray:
-    if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-
-        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
-    return np.asarray(x)
 
 
 def sweep(
@@ -221,10 +227,14 @@ def sweep(
     config: SolverConfig | None = None,
     chunk_size: int = 256,
     out: str | Path | None = None,
+    format: str = "zarr",
     resume: bool = True,
     devices: Sequence | None = None,
     sort_by: str | None = None,
     progress: bool = True,
+    client=None,
+    compile_cache: str | Path | None = None,
+    connect_timeout: float = 10.0,
 ) -> SweepResult:
     """Solve ``scenario`` on ``model`` for every grid point / member (see the module docstring).
 
@@ -233,137 +243,197 @@ def sweep(
         members: a list of {name: value} dicts (all with the same names).
         t0, t1: part of the scenario [s] (default: all of it); n_save: output grid length.
         config: `SolverConfig` (default: Rodas5P, rtol = atol = 1e-6).
-        chunk_size: members per vmapped call (rounded up to a multiple of the device count).
-        out: directory for the chunk files and the manifest (no files without it).
-        resume: reuse matching chunk files in ``out`` (a mismatching manifest raises).
-        devices: the devices to shard over (default ``jax.devices()``).
-        sort_by: a swept parameter to order the members by before chunking.
-    """
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+        chunk_size: at most this many members per chunk (one vmapped call, padded to a multiple
+            of the device count).
+        out: the Zarr store (a directory) for ``format="zarr"``, the folder of the NPZ files for
+            ``format="npz"``; nothing is written without it.
+        resume: reuse the chunks done in ``out`` (a store of another sweep raises); False
+            deletes them and starts afresh.
+        devices: in process, the devices to shard each chunk over (default ``jax.devices()``).
+        sort_by: a swept parameter to group the members by before chunking.
+        client: a `distributed.Client`, or the address of a Dask scheduler
+            (``"tcp://HOST:8786"``): run one task per chunk on its workers, which write their
+            chunks to ``out`` (required; on a file system the client and the workers share).
+        compile_cache: a folder for JAX's persistent compilation cache, used by this process and
+            by every worker (a worker that starts later loads the executables from it).
+        connect_timeout: how long to wait for the scheduler at an address [s].
 
+    Raises:
+        ValueError: a bad chunk size, format, device list, grid value (non-finite, invalid for its
+            parameter, with the allowed range), horizon, ``out`` (a file, a folder that is not a
+            sweep store), or a store of another sweep (naming what differs).
+        KeyError: an unknown parameter symbol.
+        ConnectionError: no scheduler answers at ``client`` within ``connect_timeout``.
+        ImportError: ``client`` without dask.distributed installed (the ``cluster`` extra).
+    """
     if not isinstance(chunk_size, (int, np.integer)) or isinstance(chunk_size, (bool, np.bool_)) or chunk_size < 1:
         raise ValueError(f"chunk_size must be an integer >= 1, got {chunk_size!r}")
-    devices = list(jax.devices() if devices is None else devices)
-    if not devices:
-        raise ValueError("devices must list at least one device (or be None for jax.devices()), got []")
-    names, axes, coords, shape, lam = _members_matrix(grid, members)
-    validate_members(model, names, lam)
+    if format not in FORMATS:
+        raise ValueError(f"format must be one of {', '.join(FORMATS)}, got {format!r}")
+    if client is not None and devices is not None:
+        raise ValueError("devices= is for a sweep in this process; with client= each worker uses its own devices")
+    if client is None:
+        devices = list(jax.devices() if devices is None else devices)
+        if not devices:
+            raise ValueError("devices must list at least one device (or be None for jax.devices()), got []")
+    layout = make_layout(grid, members, sort_by)
+    validate_members(model, layout.names, layout.lam)
     config = SolverConfig() if config is None else config
     if config.adjoint != "recursive":
         config = dataclasses.replace(config, adjoint="recursive")
-    problem = make_problem(model, scenario, names, t0=t0, t1=t1, n_save=n_save)
-    n_members = lam.shape[0]
-    n_dev = len(devices)
-    chunk = -(-min(chunk_size, n_members) // n_dev) * n_dev
-    if sort_by is not None:
-        if sort_by not in names:
-            raise ValueError(f"sort_by must be one of the swept names {names}, got {sort_by!r}")
-        order = np.argsort(lam[:, names.index(sort_by)], kind="stable")
-    else:
-        order = np.arange(n_members)
-    n_chunks = -(-n_members // chunk)
-    mesh = Mesh(np.asarray(devices), ("batch",))
-    sharding = NamedSharding(mesh, PartitionSpec("batch"))
-
-    t0v, t1v = float(problem.t0), float(problem.t1)
-    key = _key(model, scenario, names, lam, t0v, t1v, n_save, config, chunk, order)
-    writer = jax.process_index() == 0
-    chunk_dir = None
+    problem = make_problem(model, scenario, layout.names, t0=t0, t1=t1, n_save=n_save)
     if out is not None:
-        out = Path(out)
-        chunk_dir = out / "chunks"
-        manifest = out / MANIFEST
-        if manifest.exists() and resume:
-            old = json.loads(manifest.read_text())
-            if old.get("key") != key:
-                raise ValueError(
-                    f"{manifest} belongs to a different sweep (key {old.get('key')} != {key}); "
-                    "use another --out, or resume=False to start afresh"
-                )
-        if writer:
-            chunk_dir.mkdir(parents=True, exist_ok=True)
-            if not resume:
-                for f in chunk_dir.glob("chunk-*.npz"):
-                    f.unlink()
-            manifest.write_text(json.dumps({"key": key, "model": model.name, "scenario": scenario,
-                                            "names": list(names), "n_members": n_members, "chunk": chunk,
-                                            "n_chunks": n_chunks}, indent=2) + "\n")  # fmt: skip
+        out = check_out(out, format)
+    if client is not None and out is None:
+        raise ValueError("a sweep on Dask needs out=PATH (a store on a file system that the workers share)")
+    if compile_cache is not None:
+        compile_cache = str(Path(compile_cache).expanduser().absolute())
+        if not enable_compile_cache(compile_cache):
+            raise ValueError(f"compile_cache: cannot create the folder {compile_cache!r}")
+    first = layout.axes.index(sort_by) if (sort_by is not None and layout.is_grid) else None
+    block = block_shape(layout.shape, int(chunk_size), first)
+    settings = make_settings(model, scenario, layout, float(problem.t0), float(problem.t1), n_save, config, block,
+                             sort_by)  # fmt: skip
+    store = None if out is None else open_store(format, out)
+    if store is not None:
+        store.check(settings, resume)  # a store of another sweep is refused before anything starts
+    owned = False
+    if client is not None:
+        client, owned = connect(client, connect_timeout)
+    try:
+        return _run(model, scenario, layout, problem, n_save, config, block, settings, store, resume, devices,
+                    sort_by, progress, client, compile_cache)  # fmt: skip
+    finally:
+        if owned:
+            client.close()
 
-    n_t, n_s = int(problem.ts.shape[0]), model.n_states
+
+def check_out(out: str | Path, format: str = "zarr") -> Path:
+    """Raise ``ValueError`` unless ``out`` can hold a sweep in ``format``: for "zarr" a sweep
+    store, a missing path or an empty folder; for "npz" a folder or a missing path. Creates nothing."""
+    if format not in FORMATS:
+        raise ValueError(f"format must be one of {', '.join(FORMATS)}, got {format!r}")
+    if format == "zarr":
+        return ZarrStore.check_path(out)
+    p = Path(out)
+    if p.exists() and not p.is_dir():
+        raise ValueError(f"out: {str(p)!r} exists and is not a directory")
+    return p
+
+
+def _run(model, scenario, layout, problem, n_save, config, block, settings, store, resume, devices, sort_by,
+         progress, client, compile_cache) -> SweepResult:  # fmt: skip
+    start = time.perf_counter()
+    regions = chunk_regions(layout, block, sort_by)
+    batch = math.prod(block)
+    t0v, t1v = float(problem.t0), float(problem.t1)
+    state_names = tuple(model.state_names)
+    ts = np.asarray(problem.ts)
+    if store is not None:
+        store.open_or_create(layout, state_names, ts, settings, len(regions), block, resume)
+    done = store.done() if store is not None else np.zeros(len(regions), dtype=bool)
+
+    n_members, n_t, n_s = layout.lam.shape[0], ts.size, model.n_states
     y = np.full((n_members, n_t, n_s), np.nan)
-    codes = np.zeros(n_members, dtype=np.int64)
-    t_reached = np.zeros(n_members)
-    steps = np.zeros(n_members, dtype=np.int64)
-    loaded = computed = 0
-    out_devices = 0
-    solve_s = 0.0
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
+    codes = np.full(n_members, -1, dtype=np.int64)
+    t_reached = np.full(n_members, np.nan)
+    steps = np.full(n_members, -1, dtype=np.int64)
+    reason = np.full(n_members, "not solved", dtype=object)
 
-        bar = tqdm(total=n_chunks, desc=f"sweep {model.name} {scenario}", unit="chunk")
-    for c in range(n_chunks):
-        idx = order[c * chunk : (c + 1) * chunk]
-        n_real = idx.size
-        path = None if chunk_dir is None else chunk_dir / f"chunk-{c:05d}.npz"
-        if path is not None and resume and path.exists():
-            with np.load(path) as z:
-                if np.array_equal(z["idx"], idx):
-                    y[idx], codes[idx], t_reached[idx], steps[idx] = z["y"], z["result_code"], z["t_reached"], z["num_steps"]
-                    loaded += 1
-                    if bar is not None:
-                        bar.update(1)
-                    continue
-        padded = np.concatenate([idx, np.repeat(idx[-1:], chunk - n_real)])
-        start = time.perf_counter()
-        traj = plain_batch(problem, _global_batch(lam[padded], sharding), config)
-        out_devices = len(traj.y.sharding.device_set)
-        yc = _gather(traj.y)[:n_real]
-        cc = _gather(traj.result_code)[:n_real]
-        tc = _gather(traj.t_reached)[:n_real]
-        sc = _gather(traj.num_steps)[:n_real]
-        solve_s += time.perf_counter() - start
-        y[idx], codes[idx], t_reached[idx], steps[idx] = yc, cc, tc, sc
-        computed += 1
-        if path is not None and writer:
-            _atomic_savez(path, idx=idx, y=yc, result_code=cc, t_reached=tc, num_steps=sc)
+    def put(idx, arrays):
+        y[idx], codes[idx], t_reached[idx] = arrays["y"], arrays["result_code"], arrays["t_reached"]
+        steps[idx], reason[idx] = arrays["num_steps"], arrays["reason"]
+
+    todo, loaded = [], 0
+    for c, region in enumerate(regions):
+        idx = layout.members_at(region)
+        arrays = store.read(c, region, idx, state_names) if done[c] else None
+        if arrays is None:
+            todo.append((c, region, idx))
+        else:
+            put(idx, arrays)
+            loaded += 1
+    desc = f"sweep {model.name} {scenario}"
+    solve_s, out_devices, extra = 0.0, 0, {}
+    if client is None:
+        bar = None
+        if progress:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=len(regions), initial=loaded, desc=desc, unit="chunk")
+        for c, region, idx in todo:
+            res = solve_chunk(problem, layout.lam[idx], batch, config, devices)
+            if store is not None:
+                store.write(c, region, idx, res, state_names)
+            put(idx, res)
+            solve_s += res["solve_s"]
+            out_devices = res["devices"]
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(failed=int(np.sum((reason != "") & (reason != "not solved"))))
         if bar is not None:
-            bar.update(1)
-            bar.set_postfix(failed=int(np.sum(codes[order[: (c + 1) * chunk]] != 0)))
-    if bar is not None:
-        bar.close()
+            bar.close()
+        extra["devices"] = [str(d) for d in devices]
+    else:
+        job = ChunkJob(model=model, scenario=scenario, names=layout.names, t0=t0v, t1=t1v, n_save=n_save,
+                       config=config, batch=batch, store=str(store.path.absolute()), format=format_of(store),
+                       state_names=state_names, key=settings.key, compile_cache=compile_cache)  # fmt: skip
+        ran = run_on_client(client, job, [(c, region, idx, layout.lam[idx]) for c, region, idx in todo], progress, desc)
+        workers: dict[str, int] = {}
+        for s in ran["summaries"]:
+            solve_s += s["solve_s"]
+            out_devices = max(out_devices, s["devices"])
+            workers[s["worker"]] = workers.get(s["worker"], 0) + int(s["solved"])
+        store.reload()  # the workers wrote to it
+        for c, region, idx in todo:
+            put(idx, store.read(c, region, idx, state_names))
+        extra = {"scheduler": client.scheduler.address, "workers": workers,
+                 "tasks": [{k: s[k] for k in ("chunk", "worker", "pid", "solved", "solve_s", "task_s", "first")}
+                           for s in sorted(ran["summaries"], key=lambda s: s["chunk"])]}  # fmt: skip
 
-    reason = _reasons(codes, y)
     meta = {"model": model.name, "scenario": scenario, "t0": t0v, "t1": t1v, "n_save": n_save,
-            "solver": config.solver_name, "rtol": float(config.rtol), "atol": float(config.atol),
-            "devices": [str(d) for d in devices], "chunk": chunk, "n_chunks": n_chunks,
-            "chunks_loaded": loaded, "chunks_computed": computed, "solve_wall_s": solve_s,
-            "output_devices": out_devices,
-            "key": key, "sort_by": sort_by}  # fmt: skip
+            "solver": config.solver_name, "rtol": float(config.rtol), "atol": float(config.atol), **extra,
+            "chunk": batch, "block": list(block), "n_chunks": len(regions), "chunks_loaded": loaded,
+            "chunks_computed": len(todo), "solve_wall_s": solve_s, "wall_s": time.perf_counter() - start,
+            "output_devices": out_devices, "key": settings.key, "sort_by": sort_by,
+            "format": None if store is None else format_of(store),
+            "settings": settings.items}  # fmt: skip
+    if layout.is_grid:
+        axes, coords = layout.axes, dict(layout.coords)
+    else:
+        axes, coords = ("member",), {"member": np.arange(n_members)}
+    shape = layout.shape
     res = SweepResult(
-        axes=tuple(axes), coords=coords, names=names, lam=lam.reshape(*shape, len(names)),
-        t=np.asarray(problem.ts), y=y.reshape(*shape, n_t, n_s), state_names=tuple(model.state_names),
-        result_code=codes.reshape(shape), t_reached=t_reached.reshape(shape), num_steps=steps.reshape(shape),
-        reason=reason.reshape(shape), meta=meta,
+        axes=tuple(axes), coords=coords, names=layout.names, lam=layout.lam.reshape(*shape, len(layout.names)),
+        t=ts, y=y.reshape(*shape, n_t, n_s), state_names=state_names, result_code=codes.reshape(shape),
+        t_reached=t_reached.reshape(shape), num_steps=steps.reshape(shape), reason=reason.reshape(shape), meta=meta,
     )  # fmt: skip
-    if out is not None and writer:
-        res.save(out)
+    if store is not None and format_of(store) == "npz":
+        res.save(store.path)
     return res
 
 
-def load(out: str | Path) -> SweepResult:
-    """Read a `SweepResult` written by `SweepResult.save`."""
-    out = Path(out)
-    meta = json.loads((out / "sweep.json").read_text())
-    with np.load(out / "sweep.npz", allow_pickle=False) as z:
-        axes = tuple(str(a) for a in z["axes"])
-        coords = {a: z[f"coord_{a}"] for a in axes}
-        keep = ("model", "scenario", "t0", "t1", "n_save", "solver", "rtol", "atol", "devices", "chunk",
-                "n_chunks", "chunks_loaded", "chunks_computed", "solve_wall_s", "output_devices", "key", "sort_by")  # fmt: skip
-        return SweepResult(axes=axes, coords=coords, names=tuple(str(n) for n in z["names"]), lam=z["lam"],
-                           t=z["t"], y=z["y"], state_names=tuple(str(s) for s in z["state_names"]),
-                           result_code=z["result_code"], t_reached=z["t_reached"], num_steps=z["num_steps"],
-                           reason=z["reason"].astype(object), meta={k: meta[k] for k in keep if k in meta})  # fmt: skip
+def load(path: str | Path) -> SweepResult:
+    """Read a sweep back: a Zarr store (or a folder holding ``sweep.zarr``, as ``epcjax sweep``
+    writes), a netCDF file of `SweepResult.to_netcdf`, or the NPZ layout (``sweep.npz`` +
+    ``sweep.json``). Members of a store that are not solved yet have ``result_code`` -1 and the
+    reason ``"not solved"``."""
+    p = Path(path)
+    if p.is_dir() and not ZarrStore.is_store(p) and ZarrStore.is_store(p / "sweep.zarr"):
+        p = p / "sweep.zarr"
+    if ZarrStore.is_store(p):
+        store = ZarrStore(p)
+        done = store.done()
+        return SweepResult.from_xarray(store.dataset(), {"n_chunks": int(done.size), "chunks_done": int(done.sum())})
+    if p.is_file() and p.suffix == ".nc":
+        import xarray as xr
+
+        with xr.open_dataset(p, engine="scipy") as ds:
+            return SweepResult.from_xarray(ds.load())
+    if (p / "sweep.npz").is_file():
+        return SweepResult(**fields_from_npz(p, META_KEYS))
+    raise FileNotFoundError(f"no sweep at {str(p)!r}: expected a Zarr store, a folder with sweep.zarr or "
+                            "sweep.npz + sweep.json, or a .nc file")  # fmt: skip
 
 
 def grid_from_spec(specs: Sequence[str]) -> dict[str, np.ndarray]:

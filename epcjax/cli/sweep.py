@@ -1,12 +1,15 @@
-"""``epcjax sweep``: one scenario over a grid or a list of parameter sets, vmapped and sharded."""
+"""``epcjax sweep``: one scenario over a grid or a list of parameter sets, vmapped and sharded, in
+this process or as Dask tasks (``--scheduler``, ``--local-workers``)."""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 from pathlib import Path
 
-from ._common import UsageError, check_output_dir, existing_file, int_at_least, nonnegative_float, positive_float, user_input
+from ._common import (UsageError, check_output_dir, existing_file, int_at_least, message_of, nonnegative_float,
+                      positive_float, user_input)  # fmt: skip
 from .sensitivity import add_solver_args, config_from
 
 
@@ -15,13 +18,16 @@ def register(sub) -> None:
 
     p = sub.add_parser(
         "sweep",
-        help="Run a scenario over a parameter grid or list (vmap, chunks on disk, sharded over all devices); "
-        "writes sweep.npz/json and plots.",
+        help="Run a scenario over a parameter grid or list (vmap, chunks stored as they finish, sharded over "
+        "all devices or run on a Dask cluster); writes a Zarr store, sweep.json and plots.",
         description="Grid axes: --grid NAME=lo:hi:n[:log] or NAME=v1,v2,... (repeatable; MODEL.md symbols). "
-        "Or --members FILE.json with a list of {name: value}. Finished chunks go to OUT/chunks/ as they "
-        "finish; rerunning the same command resumes. Failed members are listed with their reason in "
-        "OUT/sweep.json. Writes OUT/sweep.npz (y with dims [*axes, t, state]), OUT/sweep.json, "
-        "OUT/sweep.png (the final value of --plot-state over the grid) and OUT/trajectories.png.",
+        "Or --members FILE.json with a list of {name: value}. Finished chunks go to the Zarr store "
+        "OUT/sweep.zarr (one variable per state, dims [*axes, t], with units) as they finish; rerunning the "
+        "same command solves only the missing chunks. --format npz writes OUT/chunks/, OUT/sweep.npz (y with "
+        "dims [*axes, t, state]) instead; nc and mat also export OUT/sweep.nc or OUT/sweep.mat. Failed members "
+        "are listed with their reason in OUT/sweep.json. Plots: OUT/sweep.png (the final value of --plot-state "
+        "over the grid) and OUT/trajectories.png. --scheduler ADDRESS or --local-workers N run one Dask task "
+        "per chunk (the cluster extra); the workers write to the store, so OUT must be on a file system they share.",
     )
     p.add_argument("--model", choices=("m0", "m1", "m2"), default="m2", help="model (default m2)")
     p.add_argument("--scenario", choices=NAMES, default="m2-disengage-max", help="scenario (default m2-disengage-max)")
@@ -32,10 +38,20 @@ def register(sub) -> None:
     p.add_argument("--n-save", type=int_at_least(2), default=201, help="output grid points (default 201)")
     p.add_argument("--chunk-size", type=int_at_least(1), default=256, help="members per vmapped call (default 256)")
     p.add_argument("--sort-by", default=None, help="order members by this swept parameter (stiffness bucketing)")
-    p.add_argument("--no-resume", action="store_true", help="ignore and delete existing chunk files")
+    p.add_argument("--no-resume", action="store_true", help="ignore and delete the chunks already stored")
     p.add_argument("--plot-state", default="x_pst", help="state whose final value is plotted (default x_pst)")
     add_solver_args(p)
     p.add_argument("--out", default="epcjax-out/sweep", help="output directory (default epcjax-out/sweep)")
+    p.add_argument("--format", choices=("zarr", "npz", "nc", "mat"), default="zarr",
+                   help="zarr: the store OUT/sweep.zarr (default); npz: the NPZ files; nc, mat: the store plus "
+                        "OUT/sweep.nc (netCDF-3) or OUT/sweep.mat (MATLAB)")  # fmt: skip
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                       help="run the chunks on the Dask cluster of this scheduler (e.g. tcp://HOST:8786)")  # fmt: skip
+    where.add_argument("--local-workers", type=int_at_least(1), default=None, metavar="N",
+                       help="run the chunks on a local Dask cluster of N worker processes")  # fmt: skip
+    p.add_argument("--connect-timeout", type=positive_float, default=10.0,
+                   help="seconds to wait for --scheduler (default 10)")  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -98,13 +114,38 @@ def _read_members(path: str) -> list[dict]:
     return members
 
 
+@contextlib.contextmanager
+def _dask_client(args):
+    """None (a sweep in this process), a client of --scheduler, or one of a --local-workers cluster."""
+    if args.scheduler is None and args.local_workers is None:
+        yield None
+        return
+    from ..analysis.sweep import connect, local_cluster
+
+    if args.scheduler is not None:
+        try:
+            client, _ = connect(args.scheduler, args.connect_timeout)
+        except (ValueError, OSError, ImportError) as err:
+            raise UsageError(f"argument --scheduler: {message_of(err)}") from err
+        with client:
+            yield client
+        return
+    try:
+        from distributed import Client
+    except ImportError as err:
+        raise UsageError("argument --local-workers: running on Dask needs dask.distributed: "
+                         "pip install 'epcjax[cluster]'") from err  # fmt: skip
+    with local_cluster(args.local_workers) as cluster, Client(cluster) as client:
+        yield client
+
+
 def run(args: argparse.Namespace) -> int:
     import jax
-    import numpy as np
 
     from .. import make_model
-    from ..analysis.sweep import grid_from_spec, sweep, validate_members
-    from ..analysis.sensitivity import check_names, make_problem
+    from ..analysis.sweep import (StoreMismatchError, check_out, grid_from_spec, parameter_matrix, sweep,
+                                  validate_members)  # fmt: skip
+    from ..analysis.sensitivity import make_problem
 
     if bool(args.grid) == bool(args.members):
         raise UsageError("give --grid NAME=SPEC (one or more) or --members FILE.json")
@@ -113,19 +154,7 @@ def run(args: argparse.Namespace) -> int:
         grid = grid_from_spec(args.grid) if args.grid else None
     members = _read_members(args.members) if args.members else None
     with user_input("--grid" if grid else "--members"):
-        if grid:
-            names = tuple(grid)
-            mesh = np.meshgrid(*[np.asarray(grid[n], dtype=float) for n in names], indexing="ij")
-            lam = np.stack([m.reshape(-1) for m in mesh], axis=-1)
-        else:
-            names = check_names(list(members[0]))
-            for k, m in enumerate(members):
-                if set(m) != set(names):
-                    raise ValueError(f"member {k} sets {sorted(m)}, but member 0 sets {sorted(names)}")
-            try:
-                lam = np.asarray([[float(m[n]) for n in names] for m in members], dtype=float)
-            except (TypeError, ValueError) as err:
-                raise ValueError(f"member values must be numbers: {err}") from None
+        names, lam = parameter_matrix(grid, members)
         model = make_model(args.model)
         validate_members(model, names, lam)
     if args.sort_by is not None and args.sort_by not in names:
@@ -135,17 +164,40 @@ def run(args: argparse.Namespace) -> int:
     with user_input():
         config = config_from(args)
         make_problem(model, args.scenario, names, t0=args.t0, t1=args.t1, n_save=args.n_save)
+    store_format = "npz" if args.format == "npz" else "zarr"
+    with user_input("--out"):
+        target = check_out(out if store_format == "npz" else out / "sweep.zarr", store_format)
     n = lam.shape[0]
-    print(f"{args.model.upper()} {args.scenario}: {n} members on {len(jax.devices())} device(s) "
-          f"({', '.join(str(d) for d in jax.devices())}); chunks of {args.chunk_size}")  # fmt: skip
-    res = sweep(model, args.scenario, grid=grid, members=members, t0=args.t0, t1=args.t1, n_save=args.n_save,
-                config=config, chunk_size=args.chunk_size, out=out, resume=not args.no_resume,
-                sort_by=args.sort_by, progress=not args.no_progress)  # fmt: skip
-    written = [out / "sweep.npz", out / "sweep.json"] + _plots(res, out, args.plot_state)
+    with _dask_client(args) as client:
+        if client is None:
+            where = f"{len(jax.devices())} device(s) ({', '.join(str(d) for d in jax.devices())})"
+        else:
+            where = f"{len(client.scheduler_info().get('workers', {}))} Dask worker(s) of {client.scheduler.address}"
+        print(f"{args.model.upper()} {args.scenario}: {n} members on {where}; chunks of at most {args.chunk_size}")
+        try:
+            res = sweep(model, args.scenario, grid=grid, members=members, t0=args.t0, t1=args.t1,
+                        n_save=args.n_save, config=config, chunk_size=args.chunk_size, out=target,
+                        format=store_format, resume=not args.no_resume, sort_by=args.sort_by,
+                        progress=not args.no_progress, client=client,
+                        compile_cache=jax.config.jax_compilation_cache_dir if client is not None else None)  # fmt: skip
+        except StoreMismatchError as err:  # raised before anything is written
+            raise UsageError(f"argument --out: {message_of(err)}") from err
+    written = [target] if store_format == "zarr" else [out / "sweep.npz"]
+    if store_format == "zarr":
+        from ..io import write_json
+
+        write_json(out / "sweep.json", res.summary())
+    written.append(out / "sweep.json")
+    if args.format == "nc":
+        written.append(res.to_netcdf(out / "sweep.nc"))
+    elif args.format == "mat":
+        written.append(res.to_mat(out / "sweep.mat"))
+    written += _plots(res, out, args.plot_state)
     m = res.meta
-    rate = m["chunks_computed"] * m["chunk"] / m["solve_wall_s"] if m["solve_wall_s"] > 0 else float("nan")
+    solved = m["chunks_computed"] * m["chunk"]
+    rate = solved / m["wall_s"] if m["wall_s"] > 0 and solved else float("nan")
     print(f"{res.result_code.size} members, {int((~res.ok).sum())} failed; {m['chunks_computed']} chunks solved, "
-          f"{m['chunks_loaded']} loaded; {m['solve_wall_s']:.2f} s solving (incl. compilation) = {rate:.1f} members/s")  # fmt: skip
+          f"{m['chunks_loaded']} loaded; {m['wall_s']:.2f} s (incl. compilation) = {rate:.1f} members/s")  # fmt: skip
     for f in res.failed()[:10]:
         print(f"  failed {f['values']}: {f['reason']} (t = {f['t_reached']:.4g} s)")
     print("wrote " + ", ".join(str(p) for p in written))

@@ -5,7 +5,8 @@ a few executables (one problem structure per model: the horizon and the toleranc
 the output-grid length is fixed; the forward-mode executable also serves the finite differences,
 the identification data and every fit evaluation) and the solver-heavy blocks run as background
 processes (`_worker.py`): M2, M0 (+ the 2-parameter identification), the M0 sensitivity
-equation, and M1 + the sharded sweeps (which must set ``XLA_FLAGS`` before JAX is imported).
+equation, M1 + the sharded sweeps (which must set ``XLA_FLAGS`` before JAX is imported), and the
+sweeps on a local Dask cluster of two worker processes (which inherit the job's ``XLA_FLAGS``).
 They start as soon as collection has selected a test that needs them, compile with XLA's backend
 optimisation off, and are awaited by their tests, which run last; this process meanwhile runs
 the stability tests and the cheap ones.
@@ -42,6 +43,7 @@ WORKERS = {
     "m2": (("test_m2_", "test_reverse_", "test_x_pst_", "test_save_"), {"XLA_FLAGS": FAST_COMPILE}),
     "sharding": (("test_sweep_sharded", "test_grid_is_labelled", "test_m1_"),
                  {"XLA_FLAGS": f"--xla_force_host_platform_device_count=2 {FAST_COMPILE}"}),
+    "cluster": (("test_cluster_",), {"XLA_FLAGS": FAST_COMPILE}),
 }
 _JOBS: dict[str, tuple[subprocess.Popen, Path]] = {}
 

@@ -1,4 +1,5 @@
-"""Sweeps: sharded == unsharded on 2 forced CPU devices, failures recorded, resume, labels."""
+"""Sweeps: sharded == unsharded on 2 forced CPU devices, failures recorded, resume (NPZ files and
+the Zarr store), labels."""
 
 from __future__ import annotations
 
@@ -19,6 +20,12 @@ def test_sweep_sharded_equals_unsharded(worker):
     assert res["meta_single"]["output_devices"] == 1
     np.testing.assert_array_equal(z["codes_sharded"], z["codes_single"])
     np.testing.assert_array_equal(z["y_sharded"], z["y_single"])  # bit for bit
+
+
+def test_sweep_sharded_in_process_imports_no_dask(worker):
+    """The sweeps of the sharding job (Zarr and NPZ, in process) never import Dask: it is the
+    optional extra of the Dask execution only."""
+    assert worker("sharding")["dask_imported"] == []
 
 
 def test_sweep_sharded_records_failures_and_resumes(worker):
