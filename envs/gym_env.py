@@ -87,17 +87,22 @@ def action_space(core: ClutchCore) -> spaces.Space:
 _COMPILED: dict = {}
 
 
-def compiled(core: ClutchCore, batched: bool):
-    """Jitted (reset, step) of ``core``, cached per core (and batched or not) for the process."""
+def vmapped(core: ClutchCore):
+    """``(reset, step)`` of ``core`` over a leading batch axis of keys, states and actions (the
+    `EnvParams` shared), not jitted (to jit, or to call inside another jitted function)."""
     import jax
 
+    return jax.vmap(core.reset, in_axes=(0, None)), jax.vmap(core.step, in_axes=(0, 0, 0, None))
+
+
+def compiled(core: ClutchCore, batched: bool):
+    """Jitted (reset, step) of ``core``, cached per core (and batched or not) for the process."""
     from .jit import jit
 
     key = (core, batched)
     if key not in _COMPILED:
         if batched:
-            r = jit(jax.vmap(core.reset, in_axes=(0, None)))
-            s = jit(jax.vmap(core.step, in_axes=(0, 0, 0, None)))
+            r, s = (jit(f) for f in vmapped(core))
         else:
             r, s = jit(core.reset), jit(core.step)
         _COMPILED[key] = (r, s)

@@ -29,13 +29,14 @@ each env keeps its own PRNG chain (the chain of a single `ClutchEnv` seeded with
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from .gym_env import action_space, build, compiled, observation_space
+from .gym_env import action_space, build, compiled, observation_space, vmapped
 
 AUTORESET_MODES = {"next_step": AutoresetMode.NEXT_STEP, "same_step": AutoresetMode.SAME_STEP}
 
@@ -55,51 +56,51 @@ def as_autoreset_mode(mode: str | AutoresetMode) -> AutoresetMode:
                      f"'same_step', got {mode!r}")  # fmt: skip
 
 
-_STEPS: dict = {}  # core -> its jitted vector step
-_SPLIT: dict = {}
-
-
-def _split(keys):
-    """``(keys', subkeys)``: every env's key (N, 2) split in two (jitted once)."""
+def _split_each(keys):
+    """``(keys', subkeys)``: every env's key (N, 2) split in two."""
     import jax
 
-    if not _SPLIT:
-        _SPLIT["f"] = jax.jit(jax.vmap(lambda k: tuple(jax.random.split(k))))
-    return _SPLIT["f"](keys)
+    return jax.vmap(lambda k: tuple(jax.random.split(k)))(keys)
 
 
+@functools.cache
+def _split():
+    """`_split_each`, jitted once for the process (the vector env's `reset`)."""
+    import jax
+
+    return jax.jit(_split_each)
+
+
+@functools.cache
 def vector_step(core):
     """The vector env's jitted step of ``core`` (cached per core for the process; one compile
     serves both auto-reset modes):
 
     ``(keys', obs, state', reward, terminated, truncated, info) = f(keys, state, actions, params,
     hold)`` with keys (N, 2) uint32, the batched `EnvState`, actions (N, action_dim) or (N,),
-    ``hold`` (N,) bool. Every env's key splits into its next key and the step's key, then
-    ``vmap(core.step)`` (transition + same-step auto-reset). An env with ``hold[i]`` is left as it
-    was: key, state and observation (``state.obs``) unchanged, reward 0, no flags, every ``info``
-    entry zero (the NEXT_STEP reset call, whose action is ignored)."""
+    ``hold`` (N,) bool. Every env's key splits into its next key and the step's key, then the
+    batched core step of `envs.gym_env.vmapped` (transition + same-step auto-reset). An env with
+    ``hold[i]`` is left as it was: key, state and observation (``state.obs``) unchanged, reward 0,
+    no flags, every ``info`` entry zero (the NEXT_STEP reset call, whose action is ignored)."""
     import jax
     import jax.numpy as jnp
 
     from .jit import jit
 
-    if core not in _STEPS:
-        split = jax.vmap(lambda k: tuple(jax.random.split(k)))
-        step = jax.vmap(core.step, in_axes=(0, 0, 0, None))
+    step = vmapped(core)[1]
 
-        def f(keys, state, actions, params, hold):
-            def keep(old, new):
-                return jax.tree_util.tree_map(
-                    lambda o, n: jnp.where(hold.reshape(hold.shape + (1,) * (n.ndim - 1)), o, n), old, new)
+    def f(keys, state, actions, params, hold):
+        def keep(old, new):
+            return jax.tree_util.tree_map(
+                lambda o, n: jnp.where(hold.reshape(hold.shape + (1,) * (n.ndim - 1)), o, n), old, new)
 
-            nxt_keys, sub = split(keys)
-            obs, nxt, reward, terminated, truncated, info = step(sub, state, actions, params)
-            zero = jax.tree_util.tree_map(jnp.zeros_like, info)
-            return (keep(keys, nxt_keys), keep(state.obs, obs), keep(state, nxt), keep(jnp.zeros_like(reward), reward),
-                    terminated & ~hold, truncated & ~hold, keep(zero, info))  # fmt: skip
+        nxt_keys, sub = _split_each(keys)
+        obs, nxt, reward, terminated, truncated, info = step(sub, state, actions, params)
+        zero = jax.tree_util.tree_map(jnp.zeros_like, info)
+        return (keep(keys, nxt_keys), keep(state.obs, obs), keep(state, nxt), keep(jnp.zeros_like(reward), reward),
+                terminated & ~hold, truncated & ~hold, keep(zero, info))  # fmt: skip
 
-        _STEPS[core] = jit(f)
-    return _STEPS[core]
+    return jit(f)
 
 
 def _lanes(mask: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -159,7 +160,7 @@ class ClutchVectorEnv(VectorEnv):
         """Start a new episode in every env: ``(obs (num_envs, obs_dim), {})``."""
         if seed is not None or self._keys is None:
             self._keys = self._seed_keys(seed)
-        self._keys, sub = _split(self._keys)
+        self._keys, sub = _split()(self._keys)
         obs, self._state = self._reset_fn(sub, self.params)
         self._needs_reset = np.zeros(self.num_envs, bool)
         return np.asarray(obs), {}
