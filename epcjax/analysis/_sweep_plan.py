@@ -275,28 +275,3 @@ def solve_chunk(problem: Problem, lam: np.ndarray, batch: int, config: SolverCon
     res["reason"] = reasons(codes, y)
     res["devices"] = out_devices
     return res
-
-
-def enable_compile_cache(path) -> bool:
-    """Point JAX's persistent compilation cache of this process at ``path`` (created if missing):
-    every executable that took >= 0.1 s to compile is stored there, and a process that finds one
-    loads it instead of compiling. Returns False (and changes nothing) where the folder cannot be
-    created; a no-op when the cache already uses ``path``."""
-    from pathlib import Path
-
-    path = str(Path(path).expanduser().absolute())
-    if jax.config.jax_compilation_cache_dir == path:
-        return True
-    try:
-        Path(path).mkdir(parents=True, exist_ok=True)
-    except OSError:
-        return False
-    switching = bool(jax.config.jax_compilation_cache_dir)
-    jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
-    if switching:  # the cache binds to its first folder; start it afresh on the new one
-        from jax.experimental.compilation_cache import compilation_cache
-
-        compilation_cache.reset_cache()
-    return True

@@ -44,11 +44,10 @@ import numpy as np
 
 from .. import params as P
 from ..models.base import PlantModel
-from ..solvers import SolverConfig
+from ..solvers import SolverConfig, enable_compile_cache
 from ._sweep_dask import ChunkJob, connect, local_cluster, run_on_client
 from ._sweep_plan import Layout, Settings, block_shape, chunk_regions, make_layout, make_settings, solve_chunk
-from ._sweep_plan import enable_compile_cache
-from ._sweep_store import StoreMismatchError, ZarrStore, dataset, fields_from_dataset, fields_from_npz, format_of
+from ._sweep_store import StoreMismatchError, ZarrStore, dataset, fields_from_dataset, fields_from_npz
 from ._sweep_store import open_store, store_attrs, write_mat, write_netcdf
 from .sensitivity import check_names, make_problem
 
@@ -376,7 +375,7 @@ def _run(model, scenario, layout, problem, n_save, config, block, settings, stor
         extra["devices"] = [str(d) for d in devices]
     else:
         job = ChunkJob(model=model, scenario=scenario, names=layout.names, t0=t0v, t1=t1v, n_save=n_save,
-                       config=config, batch=batch, store=str(store.path.absolute()), format=format_of(store),
+                       config=config, batch=batch, store=str(store.path.absolute()), format=store.format,
                        state_names=state_names, key=settings.key, compile_cache=compile_cache)  # fmt: skip
         ran = run_on_client(client, job, [(c, region, idx, layout.lam[idx]) for c, region, idx in todo], progress, desc)
         workers: dict[str, int] = {}
@@ -396,7 +395,7 @@ def _run(model, scenario, layout, problem, n_save, config, block, settings, stor
             "chunk": batch, "block": list(block), "n_chunks": len(regions), "chunks_loaded": loaded,
             "chunks_computed": len(todo), "solve_wall_s": solve_s, "wall_s": time.perf_counter() - start,
             "output_devices": out_devices, "key": settings.key, "sort_by": sort_by,
-            "format": None if store is None else format_of(store),
+            "format": None if store is None else store.format,
             "settings": settings.items}  # fmt: skip
     if layout.is_grid:
         axes, coords = layout.axes, dict(layout.coords)
@@ -408,7 +407,7 @@ def _run(model, scenario, layout, problem, n_save, config, block, settings, stor
         t=ts, y=y.reshape(*shape, n_t, n_s), state_names=state_names, result_code=codes.reshape(shape),
         t_reached=t_reached.reshape(shape), num_steps=steps.reshape(shape), reason=reason.reshape(shape), meta=meta,
     )  # fmt: skip
-    if store is not None and format_of(store) == "npz":
+    if store is not None and store.format == "npz":
         res.save(store.path)
     return res
 

@@ -17,11 +17,6 @@ from pathlib import Path
 
 OFF_VALUES = ("0", "false", "no", "off")
 
-# Cache every executable that took at least this long to compile. JAX's default (1 s) would leave
-# out the many smaller programs a run compiles (the initial-value and output evaluations, the
-# interpolations); below ~0.1 s loading the entry costs about as much as compiling it.
-MIN_COMPILE_TIME_S = 0.1
-
 
 def cache_dir() -> Path:
     """Where the cache lives: ``$EPCJAX_CACHE_DIR``, else ``$XDG_CACHE_HOME/epcjax/jax``, else ``~/.cache/epcjax/jax``."""
@@ -37,24 +32,17 @@ def enabled(flag_off: bool = False) -> bool:
 
 
 def configure(flag_off: bool = False) -> Path | None:
-    """Turn the persistent compilation cache on (returns its folder) or off (returns None).
-
-    Sets ``jax_compilation_cache_dir``, ``jax_persistent_cache_min_compile_time_secs`` and
-    ``jax_persistent_cache_min_entry_size_bytes`` (-1: no size limit). Off sets the folder to
-    None. A folder that cannot be created leaves the cache off (the command still runs).
+    """Turn the persistent compilation cache on in `cache_dir` (returns the folder;
+    `epcjax.solvers.enable_compile_cache` sets JAX's options) or off (returns None: the folder
+    option set to None). A folder that cannot be created leaves the cache off (the command still
+    runs).
     """
     import jax
 
-    if not enabled(flag_off):
-        jax.config.update("jax_compilation_cache_dir", None)
-        return None
+    from ..solvers import enable_compile_cache
+
     path = cache_dir()
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError:
-        jax.config.update("jax_compilation_cache_dir", None)
-        return None
-    jax.config.update("jax_compilation_cache_dir", str(path))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_TIME_S)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
-    return path
+    if enabled(flag_off) and enable_compile_cache(path):
+        return path
+    jax.config.update("jax_compilation_cache_dir", None)
+    return None
