@@ -315,6 +315,22 @@ def _registry() -> dict[str, tuple[Callable[[Params], Any], ...]]:
 _REGISTRY = _registry()
 
 
+# The unit of every parameter symbol of `names` (docs/parameters.md; "1": dimensionless), for
+# labelled outputs (a sweep's coordinates).
+UNITS: dict[str, str] = {
+    "kappa": "1", "R": "J/(kg K)", "mu0": "V s/(A m)", "r_DS": "Ohm", "U_BR": "V",
+    "d_s": "m", "d_b": "m", "d_arm_s": "m", "d_arm_b": "m", "s_s": "N/m", "s_b": "N/m", "x0_s": "m", "x0_b": "m",
+    "m_s": "kg", "m_b": "kg", "N_s": "1", "N_b": "1", "R_s": "Ohm", "R_b": "Ohm", "x_lim2_s": "m", "x_lim2_b": "m",
+    "alpha_s": "1", "alpha_b": "1", "R_mag_s": "A/(V s)", "R_mag_b": "A/(V s)", "c_v_s": "N/m", "c_v_b": "N/m",
+    "k_v_s": "N s/m", "k_v_b": "N s/m", "k_cv_s": "N s/m", "k_cv_b": "N s/m", "x_lim1_s": "m", "x_lim1_b": "m",
+    "alpha": "1", "R_mag": "A/(V s)", "c_v": "N/m", "k_v": "N s/m", "k_cv": "N s/m", "x_lim1": "m",
+    "V_d": "m^3", "k_ht": "W/(m^2 K)", "A_ht": "m^2", "A_pst": "m^2", "m_pst": "kg", "mu_pst": "1",
+    "k_pst": "N s/m", "c_pst": "N/m", "k_cpst": "N s/m", "x_lim1_pst": "m", "x_lim2_pst": "m", "c_hsp": "N/m",
+    "x_hsp0": "m", "u_fr": "s/m", "Fl_scale": "1", "U_sup": "V", "p_sup": "Pa", "T_sup": "K", "p_amb": "Pa",
+    "T_amb": "K",
+}  # fmt: skip
+
+
 def names() -> tuple[str, ...]:
     """Every addressable parameter symbol."""
     return tuple(_REGISTRY)

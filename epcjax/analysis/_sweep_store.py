@@ -28,7 +28,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ._sweep_plan import Layout, Settings
+from .. import params as P
+from ._sweep_plan import Layout, Settings, reasons
+
 
 class StoreMismatchError(ValueError):
     """The store at ``out`` holds another sweep; the message names what differs."""
@@ -36,20 +38,6 @@ class StoreMismatchError(ValueError):
 
 FORMAT = "epcjax-sweep-1"  # the store's `epcjax_sweep` attribute
 RESULT_VARS = ("result_code", "reason", "num_steps", "t_reached")
-
-# Units of the parameter symbols (docs/parameters.md).
-PARAM_UNITS: dict[str, str] = {
-    "kappa": "1", "R": "J/(kg K)", "mu0": "V s/(A m)", "r_DS": "Ohm", "U_BR": "V",
-    "d_s": "m", "d_b": "m", "d_arm_s": "m", "d_arm_b": "m", "s_s": "N/m", "s_b": "N/m", "x0_s": "m", "x0_b": "m",
-    "m_s": "kg", "m_b": "kg", "N_s": "1", "N_b": "1", "R_s": "Ohm", "R_b": "Ohm", "x_lim2_s": "m", "x_lim2_b": "m",
-    "alpha_s": "1", "alpha_b": "1", "R_mag_s": "A/(V s)", "R_mag_b": "A/(V s)", "c_v_s": "N/m", "c_v_b": "N/m",
-    "k_v_s": "N s/m", "k_v_b": "N s/m", "k_cv_s": "N s/m", "k_cv_b": "N s/m", "x_lim1_s": "m", "x_lim1_b": "m",
-    "alpha": "1", "R_mag": "A/(V s)", "c_v": "N/m", "k_v": "N s/m", "k_cv": "N s/m", "x_lim1": "m",
-    "V_d": "m^3", "k_ht": "W/(m^2 K)", "A_ht": "m^2", "A_pst": "m^2", "m_pst": "kg", "mu_pst": "1",
-    "k_pst": "N s/m", "c_pst": "N/m", "k_cpst": "N s/m", "x_lim1_pst": "m", "x_lim2_pst": "m", "c_hsp": "N/m",
-    "x_hsp0": "m", "u_fr": "s/m", "Fl_scale": "1", "U_sup": "V", "p_sup": "Pa", "T_sup": "K", "p_amb": "Pa",
-    "T_amb": "K",
-}  # fmt: skip
 
 _STATE_LABELS = {  # name pattern -> (units, long name)
     r"i_(\w+)": ("A", "coil current of valve {}"), r"v_(s[le]|b[le])": ("m/s", "armature velocity of valve {}"),
@@ -112,12 +100,12 @@ def _coordinates(layout: Layout, t: np.ndarray) -> dict:
     if layout.is_grid:
         for n in layout.names:
             values = np.asarray(layout.coords[n], dtype=float)
-            out[n] = ((n,), values, {"units": PARAM_UNITS.get(n, "1"), "long_name": n})
+            out[n] = ((n,), values, {"units": P.UNITS.get(n, "1"), "long_name": n})
     else:
         pos = layout.position
         out["member"] = (("member",), pos.astype(np.int64), {"long_name": "member index"})
         for k, n in enumerate(layout.names):
-            out[n] = (("member",), layout.lam[pos, k], {"units": PARAM_UNITS.get(n, "1"), "long_name": n})
+            out[n] = (("member",), layout.lam[pos, k], {"units": P.UNITS.get(n, "1"), "long_name": n})
     return out
 
 
@@ -142,8 +130,12 @@ def dataset(layout: Layout, state_names, t, arrays: dict, attrs: dict):
 class ZarrStore:
     """A sweep's Zarr store at ``path`` (see the module docstring)."""
 
+    format = "zarr"
+
     def __init__(self, path: str | os.PathLike):
         self.path = Path(path)
+        self._g = None  # the open zarr group
+        self._all = None  # every array, as `read` loaded it
 
     # ------------------------------------------------------------------ creation and checks
     @staticmethod
@@ -221,13 +213,14 @@ class ZarrStore:
             zarr.consolidate_metadata(str(staging))
         self.path.parent.mkdir(parents=True, exist_ok=True)
         os.replace(staging, self.path)
+        self._g = self._all = None  # a new store: nothing of an earlier one is kept open
         return self
 
     # ------------------------------------------------------------------ chunks
     def _group(self):
         import zarr
 
-        if getattr(self, "_g", None) is None:
+        if self._g is None:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 self._g = zarr.open_group(str(self.path), mode="r+", use_consolidated=True)
@@ -257,7 +250,7 @@ class ZarrStore:
     def read(self, c: int, region: tuple[slice, ...], idx, state_names) -> dict:
         """The arrays of chunk ``c`` (a region), flattened like `write` takes them. The first read
         loads every array whole (one read per array, kept until the next `write` or `reload`)."""
-        if getattr(self, "_all", None) is None:
+        if self._all is None:
             g = self._group()
             self._all = {"y": np.stack([np.asarray(g[s][...]) for s in state_names], axis=-1)}
             for name in RESULT_VARS:
@@ -288,6 +281,7 @@ class NpzStore:
     (the key and its settings); `SweepResult.save` writes ``sweep.npz`` + ``sweep.json``."""
 
     MANIFEST = "manifest.json"
+    format = "npz"
 
     def __init__(self, path: str | os.PathLike):
         self.path = Path(path)
@@ -348,8 +342,6 @@ class NpzStore:
             if not np.array_equal(z["idx"], idx):
                 return None
             out = {k: z[k] for k in ("y", "result_code", "t_reached", "num_steps")}
-        from ._sweep_plan import reasons
-
         out["reason"] = reasons(out["result_code"], out["y"])
         return out
 
@@ -396,11 +388,6 @@ def fields_from_npz(out: Path, meta_keys) -> dict:
 def open_store(format: str, path: str | os.PathLike):
     """The store of a sweep in ``format`` ("zarr" or "npz") at ``path``."""
     return {"zarr": ZarrStore, "npz": NpzStore}[format](path)
-
-
-def format_of(store) -> str:
-    """"zarr" or "npz"."""
-    return "zarr" if isinstance(store, ZarrStore) else "npz"
 
 
 def write_netcdf(ds, path: str | os.PathLike) -> Path:

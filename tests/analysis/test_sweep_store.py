@@ -74,7 +74,7 @@ def test_settings_name_what_differs(m2):
 
 
 def test_units_label_every_parameter_and_state():
-    assert set(epcjax.params.names()) <= set(store.PARAM_UNITS)
+    assert set(epcjax.params.names()) <= set(epcjax.params.UNITS)
     for name in ("m0", "m1", "m2"):
         for s in epcjax.make_model(name).state_names:
             units, long_name = store.state_label(s)
