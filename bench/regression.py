@@ -184,16 +184,19 @@ def main(argv=None) -> None:
              f"core (swapped every round); per row and round, the median of at least {args.repeats} calls (more, up "
              f"to 400, until the row has run {args.min_seconds:g} s) after a compile. Three measures per call: "
              "user-space instructions retired by all the process's threads (hardware counters, "
-             "`perf_event_open`: independent of the machine's load, repeatable to ~1 %), CPU time "
+             "`perf_event_open`: independent of the machine's load), CPU time "
              "(`time.process_time`) and wall time. Each ratio is the median over rounds of the paired ratio "
-             "new / base (both versions ran at the same time), CPU with its range over rounds. Ratio <= 1.05: no "
+             "new / base (both versions ran at the same time), with its range over rounds. Ratio <= 1.05: no "
              "regression beyond 5 %; the verdict is taken on the instruction counts where the kernel grants "
              "the counters, else on CPU time.", "",
-             "| row | base CPU [s] | new CPU [s] | new / base (instructions) | new / base (CPU) | CPU range over "
-             "rounds | new / base (wall) |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+             "| row | base CPU [s] | new CPU [s] | new / base (instructions) | instructions range over rounds | "
+             "new / base (CPU) | CPU range over rounds | new / base (wall) |",
+             "|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for k, (r, w) in enumerate(zip(rows, walls)):
-        ins = f"{instrs[k]['ratio']:.3f}" if instrs else "n/a"
-        lines.append(f"| {r['row']} | {r['base_s']:.4f} | {r['new_s']:.4f} | {ins} | {r['ratio']:.3f} | "
+        ins, ins_range = "n/a", "n/a"
+        if instrs:
+            ins, ins_range = f"{instrs[k]['ratio']:.3f}", f"{instrs[k]['ratio_min']:.3f}-{instrs[k]['ratio_max']:.3f}"
+        lines.append(f"| {r['row']} | {r['base_s']:.4f} | {r['new_s']:.4f} | {ins} | {ins_range} | {r['ratio']:.3f} | "
                      f"{r['ratio_min']:.3f}-{r['ratio_max']:.3f} | {w['ratio']:.3f} |")
     verdict = instrs or rows
     worst = max(verdict, key=lambda r: r["ratio"])
