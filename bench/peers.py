@@ -17,6 +17,8 @@ Python floats (the right-hand side scipy's ``solve_ivp`` calls; its Jacobian com
   ``solve(y0)`` -> trajectory on the output grid; ``final_sensitivities(y0)`` -> d y(t1) / d
   lambda for the `SENS_PARAMS` by CVODES forward sensitivities; ``trajectory_sensitivities``
   -> S(t) on the grid.
+* `CvodesEnvLoop(rtol, atol)`: the M0 env's plant interval on CVODES (``step(y, duty)``, 5 ms PWM
+  with the IC1 projection), the loop `bench/env_peers.py` runs the env against.
 * `ScipyPeer(model, method, rtol, atol, jac=True)`: ``scipy.integrate.solve_ivp`` segment by
   segment (Radau, BDF, LSODA), Python right-hand side, CasADi Jacobian.
 
@@ -443,6 +445,62 @@ class CasadiPeer:
         t0 = time.perf_counter()
         J = np.asarray(fn(self.nominal))
         return J * self.sc[:, None], time.perf_counter() - t0
+
+
+# ----------------------------------------------------------------------------------------------
+# The env loop on CVODES: M0 under 5 ms PWM intervals
+# ----------------------------------------------------------------------------------------------
+
+TS = 5e-3  # the env's control interval [s]
+RESOLUTION = 1e-6  # the PWM on-time resolution (Section 5.4.2) [s]
+
+
+def project_ic1(duty) -> np.ndarray:
+    """Duties [sl, bl, se, be] in [0, 1] with IC1 by projection, as the env's ``duty`` action
+    does: if a load and an exhaust duty are both > 0, the direction with the larger commanded
+    flow area (alpha pi d^2 / 4 per valve; load on a tie) is kept and the other set to 0."""
+    a = np.clip(np.asarray(duty, float), 0.0, 1.0)
+    A_s, A_b = (NOMINAL["alpha"] * math.pi * v["d"] ** 2 / 4.0 for v in (SMALL, BIG))
+    if np.any(a[:2] > 0) and np.any(a[2:] > 0):
+        keep_load = a[0] * A_s + a[1] * A_b >= a[2] * A_s + a[3] * A_b
+        a = a * (np.array([1.0, 1, 0, 0]) if keep_load else np.array([0.0, 0, 1, 1]))
+    return a
+
+
+class CvodesEnvLoop:
+    """The M0 env's plant interval as a user would write it on CasADi's CVODES: one integrator
+    over the unit interval with the segment length as a parameter (dz/dtau = T f(z, md)), called
+    once per constant-duty segment of a 5 ms PWM interval and so re-initialised at every
+    switch-off instant (about 3 calls per interval). States scaled by `SCALE` (``abstol`` in
+    state-scale units, as the env's atol); dense LU. The plant only: no observation, reward or
+    valve-mass meters (the env computes those too).
+
+    ``step(y, duty) -> y'``: the 16 states [SI] after one interval of the duties (projected with
+    `project_ic1`; on-times rounded to `RESOLUTION`)."""
+
+    def __init__(self, rtol: float = 1e-4, atol: float = 1e-4, max_num_steps: int = 100_000):
+        z, p, rhs = _casadi_ode("m0")
+        T = ca.SX.sym("T")
+        dae = {"x": z, "p": ca.vertcat(p, T), "ode": T * rhs}
+        opts = dict(abstol=atol, reltol=rtol, max_num_steps=max_num_steps, linear_solver="lapacklu",
+                    disable_internal_warnings=True)  # fmt: skip
+        self.F = ca.integrator("env_interval", "cvodes", dae, 0.0, 1.0, opts)
+        self.sc = SCALE["m0"]
+        self.calls = 0
+
+    @staticmethod
+    def segments(duty) -> list[tuple[float, np.ndarray]]:
+        """[(length [s], md (4,))]: the constant-duty segments of one interval."""
+        t_off = np.round(project_ic1(duty) * TS / RESOLUTION) * RESOLUTION
+        cuts = sorted({0.0, TS} | {float(t) for t in t_off if 0.0 < t < TS})
+        return [(b - a, (t_off > a).astype(float)) for a, b in zip(cuts[:-1], cuts[1:])]
+
+    def step(self, y, duty) -> np.ndarray:
+        z = np.asarray(y, float) / self.sc
+        for length, md in self.segments(duty):
+            z = np.asarray(self.F(x0=z, p=np.concatenate([md, [length]]))["xf"]).reshape(-1)
+            self.calls += 1
+        return z * self.sc
 
 
 # ----------------------------------------------------------------------------------------------

@@ -4,7 +4,7 @@
 
 Runs, one after another in fresh processes (so that no two compete for the CPU): bench/solve.py
 (if present), work_precision.py, throughput.py, gradients.py, compile_time.py, m0_env_bound.py,
-split_scheme.py, rosenbrock_paths.py, regression.py, sweep_cluster.py; each writes
+split_scheme.py, rosenbrock_paths.py, regression.py, sweep_cluster.py, env_peers.py; each writes
 bench/results/<name>.json and .md. Then SUMMARY.md: the machine, the key numbers (medians,
 ratios) and each target of the issue marked met or not met. The default is a reduced form
 sized for the shared 2-core machine (M0 work precision on 1e-4..1e-8 with five methods, M0
@@ -37,7 +37,8 @@ BENCHES = {
     "throughput": ["--batches", "1", "16", "256", "4096", "--m0-max-batch", "256", "--budget", "30",
                    "--env-batch", "1024", "--env-steps", "20"],
     "gradients": ["--rounds", "3"],
-    "compile_time": ["--only", "M0 (default", "old default", "M1 (Rodas5P)", "M2, diffrax Tsit5", "jacfwd", "grad"],
+    "compile_time": [],
+    "env_peers": ["--rounds", "3", "--steps", "60", "--calls", "3"],
     "m0_env_bound": ["--batch", "1024", "--steps", "10", "--iters", "50", "--rounds", "3"],
     "split_scheme": ["--batch", "1024", "--rounds", "3"],
     "rosenbrock_paths": ["--rounds", "5"],
@@ -50,7 +51,9 @@ QUICK = {
     "work_precision": ["--budget", "5", "--rounds", "3", "--models", "m2", "m1"],
     "throughput": ["--batches", "1", "16", "--m0-max-batch", "16", "--env-batch", "64", "--env-steps", "20"],
     "gradients": ["--rounds", "2"],
-    "compile_time": ["--only", "default", "old default"],
+    "compile_time": ["--only", "simulate M2"],
+    "env_peers": ["--rounds", "1", "--steps", "5", "--batches", "64", "--calls", "1", "--accuracy-steps", "3",
+                  "--accuracy-seeds", "1", "--cvodes-tols", "1e-4", "--loose-tol", "0", "--parts-batch", "64"],
     "m0_env_bound": ["--batch", "64", "--steps", "3", "--iters", "20", "--rounds", "2"],
     "split_scheme": ["--batch", "64", "--rounds", "2", "--rollout-batch", "8", "--rollout-steps", "5"],
     "rosenbrock_paths": ["--rounds", "2", "--t1", "0.1"],
@@ -81,9 +84,9 @@ def _fmt(v, nd=3):
 
 
 def summary(runs: list[dict]) -> str:
-    wp, tp, gr, ct, sv, eb, ss, rp, rg, sc = (_load(n) for n in ("work_precision", "throughput", "gradients",
-                                                                 "compile_time", "solve", "m0_env_bound", "split_scheme",
-                                                                 "rosenbrock_paths", "regression", "sweep_cluster"))
+    wp, tp, gr, ct, sv, eb, ss, rp, rg, sc, envp = (_load(n) for n in (
+        "work_precision", "throughput", "gradients", "compile_time", "solve", "m0_env_bound", "split_scheme",
+        "rosenbrock_paths", "regression", "sweep_cluster", "env_peers"))
     mach = next((d["machine"] for d in (wp, tp, gr, ct, sv) if d), {})
     L = ["# Benchmark summary", "",
          f"Machine: {mach.get('cpu')}, {mach.get('cores')} cores **shared with other engineers' jobs** (1-min load "
@@ -268,14 +271,14 @@ def summary(runs: list[dict]) -> str:
         L += ["", f"Scheduler overhead {1e3 * sc['scheduler_s_per_task']:.1f} ms per task.", ""]
     # compile
     if ct:
-        L += ["## Compile time (`compile_time.json`)", "", "| entry point | first call [s] | compile estimate [s] |", "|---|---|---|"]
-        for r in ct["entries"]:
-            if "first_s" in r:
-                L.append(f"| {r['entry']} | {r['first_s']:.1f} | {r['compile_s']:.1f} |")
-        L.append("")
-        m0 = next((r for r in ct["entries"] if r["what"] == "solve:rodas5p:newton" and r["model"] == "m0" and "compile_s" in r), None)
+        L += ["## Compile time (`compile_time.json`)", "", (RESULTS / "compile_time.md").read_text().strip(), ""]
+        m0 = next((r for r in ct["entries"] if r["what"] == "simulate" and r["model"] == "m0" and "first_process" in r), None)
         if m0:
-            targets.append(("first-call compile of the M0 solve <= 10 s", f"{m0['compile_s']:.1f} s", m0["compile_s"] <= 10))
+            targets.append(("first-call compile of the M0 solve <= 10 s", f"{m0['first_process']['compile_s']:.1f} s",
+                            m0["first_process"]["compile_s"] <= 10))  # fmt: skip
+    if envp:
+        L += ["## The M0 env against a CVODES env loop (`env_peers.json`)", "", (RESULTS / "env_peers.md").read_text().strip(), ""]
+    L += _env_and_compile_targets(envp, ct, tp)
     if sv:
         L += ["## bench/solve.py (default configuration)", "", (RESULTS / "solve.md").read_text().strip(), ""]
     L += ["## Targets", "", "| target | measured | status |", "|---|---|---|"]
@@ -311,6 +314,54 @@ def summary(runs: list[dict]) -> str:
     L += ["", "Runs: " + ", ".join(f"{r['name']} ({'skipped' if 'skipped' in r else 'exit ' + str(r.get('returncode'))}"
                                     + (f", {r['wall_s']:.0f} s" if 'wall_s' in r else '') + ")" for r in runs), ""]  # fmt: skip
     return "\n".join(L)
+
+
+def _env_and_compile_targets(ep, ct, tp) -> list[str]:
+    """One table of the M0 env, batch and derivative-compile targets: the peer, the figure, the
+    ratio and met / not met."""
+    rows = []
+    if ep:
+        base = next(r for r in ep["rows"] if r["run"] == ep["base"])
+        peer = f"CVODES env loop at {base['tol']:g}: {base['env_steps_per_s']:.0f} env steps/s"
+        for r in ep["rows"]:
+            if r["tol"] != 1e-4 or r["kind"] == "cvodes":
+                continue
+            if r["kind"] == "single":
+                rows.append(("a single M0 env >= 1x the CVODES env loop", peer, f"{r['env_steps_per_s']:.0f} env steps/s",
+                             r["ratio_vs_cvodes"], 1.0))  # fmt: skip
+            elif r["batch"] >= 256:
+                rows.append((f"make_vec M0 at {r['batch']} envs >= 10x the CVODES env loop", peer,
+                             f"{r['env_steps_per_s']:.0f} env steps/s (x_pst error {r['x_pst_max_um']:.1f} um; "
+                             f"{r.get('ratio_vs_matched_cvodes', float('nan')):.2f}x the loop as accurate)",
+                             r["ratio_vs_cvodes"], 10.0))  # fmt: skip
+    if tp and "m0" in tp.get("models", {}):
+        e = tp["models"]["m0"]
+        best = max((r for x in e["epcjax"].values() for r in x["rows"] if r["batch"] == 256),
+                   key=lambda r: r["ratio_to_cvodes_loop"], default=None)  # fmt: skip
+        if best:
+            rows.append(("vmapped M0, 256 lanes >= 10x a CVODES loop of 256 solves",
+                         f"CVODES loop: {e['cvodes_loop']['runs_per_s']:.3g} runs/s",
+                         f"{best['runs_per_s']:.3g} runs/s ({tp['machine']['date']})", best["ratio_to_cvodes_loop"], 10.0))
+    if ct:
+        for r in ct["entries"]:
+            if "first_process" not in r:
+                continue
+            a, b = r["first_process"], r["second_process"]
+            if r["what"] in ("sensitivity", "gradient", "jacfwd", "grad", "grad_rolled"):
+                rows.append((f"first compile <= 15 s: {r['entry']}", "-", f"{a['compile_s']:.1f} s", None,
+                             a["compile_s"] <= 15.0))  # fmt: skip
+            rows.append((f"nothing compiled in a second process: {r['entry']}", "-",
+                         f"{b['compiled']:.0f} compiled, {b['loaded']:.0f} loaded; waits {b['compile_s']:.1f} s", None,
+                         b["compiled"] == 0))  # fmt: skip
+    if not rows:
+        return []
+    L = ["## Targets: the M0 env, batch M0 and derivative compile time", "",
+         "| target | peer | figure | ratio | status |", "|---|---|---|---|---|"]
+    for name, peer, fig, ratio, need in rows:
+        met = need if isinstance(need, bool) else ratio >= need
+        L.append(f"| {name} | {peer} | {fig} | {'-' if ratio is None else f'{ratio:.2f}x'} | "
+                 f"{'**met**' if met else '**NOT met**'} |")
+    return L + [""]
 
 
 def main(argv=None):

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import shutil
 import tempfile
 import time
@@ -92,6 +93,8 @@ def bench_model(name, scenario, grid, chunk, workers, t1, tmp: Path) -> dict:
     members = [dict(zip(grid, vals)) for vals in zip(*[m.reshape(-1) for m in mesh])]
     members = members[: 2 * row["batch"]]  # two chunks of the same batch size: the same executable
     for label, cc in (("no_cache", None), ("cache", cache)):
+        # the worker process inherits this: off means no cache at all (not the default folder)
+        os.environ["EPCJAX_COMPILE_CACHE"] = "0" if cc is None else "1"
         with local_cluster(1) as cluster, Client(cluster) as client:
             client.wait_for_workers(1)
             r = sweep(model, scenario, members=members, chunk_size=row["batch"], t1=t1, progress=False,

@@ -4,6 +4,12 @@ Importing epcjax enables float64 in JAX (``jax_enable_x64``) once, for the whole
 plant's states span 1e-7 m valve strokes to 1e6 Pa pressures, and the implicit solvers fail in
 float32 at the working tolerances. Set it before creating any JAX array you pass to epcjax.
 
+Importing epcjax also turns JAX's persistent compilation cache on, in ``$EPCJAX_CACHE_DIR`` or
+``~/.cache/epcjax/jax`` (``$XDG_CACHE_HOME`` honoured), unless JAX already has a cache folder: a
+second process with the same programs loads its executables instead of compiling them. It serves
+every jit of the process (JAX has one cache). Opt out with ``EPCJAX_COMPILE_CACHE=0`` in the
+environment before the import (`epcjax.compile_cache`).
+
 Importing epcjax also registers the Gymnasium ids ``epcjax/ClutchM{0,1,2}-v0`` (string entry
 points into `envs`; nothing heavy is imported).
 
@@ -13,6 +19,10 @@ Physics from K. Szimandl (2015), PhD thesis, BME; equations restated in MODEL.md
 import jax
 
 jax.config.update("jax_enable_x64", True)
+
+from .compile_cache import configure_compile_cache as _configure_compile_cache  # noqa: E402
+
+_configure_compile_cache(at_import=True)  # before the first JAX operation of the package
 
 from . import characteristic, inputs, params, scenarios, switches  # noqa: E402
 from .characteristic import CubicFl2, PchipTable  # noqa: E402

@@ -14,7 +14,7 @@ PACKAGES = ("epcjax", "envs", "training")
 
 # Layers, lowest first: a module may import its own layer and lower ones only.
 LAYERS = [
-    ("epcjax.validation",),
+    ("epcjax.validation", "epcjax.compile_cache"),
     ("epcjax.switches", "epcjax.smoothing", "epcjax.characteristic", "epcjax.params"),
     ("epcjax.physics",),
     ("epcjax.models", "epcjax.inputs"),

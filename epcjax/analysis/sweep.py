@@ -44,7 +44,8 @@ import numpy as np
 
 from .. import params as P
 from ..models.base import PlantModel
-from ..solvers import SolverConfig, enable_compile_cache
+from ..compile_cache import enable_compile_cache
+from ..solvers import SolverConfig
 from ._sweep_dask import ChunkJob, connect, local_cluster, run_on_client
 from ._sweep_plan import Layout, Settings, block_shape, chunk_regions, make_layout, make_settings, solve_chunk
 from ._sweep_store import StoreMismatchError, ZarrStore, dataset, fields_from_dataset, fields_from_npz

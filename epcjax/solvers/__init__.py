@@ -23,7 +23,6 @@ from ._integrate import solve_jit as solve_jit
 from ._integrate import solve_options as solve_options
 from ._jit import CPU_COMPILER_OPTIONS as CPU_COMPILER_OPTIONS
 from ._jit import FilterJit as FilterJit
-from ._jit import enable_compile_cache as enable_compile_cache
 from ._results import RESULTS as RESULTS
 from ._results import from_code as result_from_code
 from ._rosenbrock import AbstractRosenbrock as AbstractRosenbrock

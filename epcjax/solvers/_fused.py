@@ -115,6 +115,8 @@ def integrate(
     k_err = solver.error_order(None)
     ctrl = QuantisedPIDController(rtol=rtol, atol=atol, pcoeff=pcoeff, icoeff=icoeff, jump_ts=jumps, control=control)
 
+    # forward-mode AD compiles the tangents of every stage: rolled stages put them in once
+    rolled = (kind == "lax") if solver.rolled_stages is None else solver.rolled_stages
     fixed = fixed_steps > 0
     h_fixed = (t1 - t0) / max(fixed_steps, 1)
 
@@ -147,7 +149,8 @@ def integrate(
             t_stop = jnp.where(lands & (nxt <= t1), jnp.nextafter(t_end, -jnp.inf), t_new)
             t_stop = jnp.maximum(t_stop, t)
         f = step_rhs(t, t_stop)
-        z_new, err, D = solver.rosenbrock_step(f, t, z, h, t_stop, autonomous=autonomous, sparsity=sparsity)
+        z_new, err, D = solver.rosenbrock_step(f, t, z, h, t_stop, autonomous=autonomous, sparsity=sparsity,
+                                               rolled=rolled)  # fmt: skip
         accept, finite, h_next, inv_err = ctrl.decide(h, z, z_new, err, st.prev_inv_err, st.prev_rejected, k_err,
                                                       force_accept=fixed, ok=st.result == SUCCESS)  # fmt: skip
 

@@ -91,37 +91,3 @@ class FilterJit:
 CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 # the private JAX function telling whether no trace is active (jit/vmap/grad): (module, name)
 TRACE_STATE_CLEAN = ("jax._src.core", "trace_state_clean")
-
-
-
-# Cache every executable that took at least this long to compile. JAX's default (1 s) would leave
-# out the many smaller programs a run compiles (the initial-value and output evaluations, the
-# interpolations); below ~0.1 s loading the entry costs about as much as compiling it.
-CACHE_MIN_COMPILE_TIME_S = 0.1
-
-
-def enable_compile_cache(path) -> bool:
-    """Point JAX's persistent compilation cache of this process at the folder ``path`` (created if
-    missing): every executable that took >= `CACHE_MIN_COMPILE_TIME_S` to compile is stored there,
-    and a process that finds one loads it instead of compiling. Returns False (and changes
-    nothing) where the folder cannot be created.
-
-    JAX binds the cache to the folder of its first compilation with a cache; switching to another
-    folder later starts the cache afresh on it. The one place the package sets these options
-    (the command line, sweep workers)."""
-    from pathlib import Path
-
-    path = str(Path(path).expanduser().absolute())
-    try:
-        Path(path).mkdir(parents=True, exist_ok=True)
-    except OSError:
-        return False
-    previous = jax.config.jax_compilation_cache_dir
-    jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", CACHE_MIN_COMPILE_TIME_S)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
-    if previous and previous != path:
-        from jax.experimental.compilation_cache import compilation_cache
-
-        compilation_cache.reset_cache()
-    return True

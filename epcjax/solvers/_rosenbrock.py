@@ -220,6 +220,15 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
         autonomous: the vector field does not depend on t within a step (skip df/dt); true of
             the plants under a piecewise-constant input whose switching instants the step-size
             controller lands on (epcjax sets it there).
+        rolled_stages: the stages as one loop over the tableau's rows (``True``), or unrolled
+            (``False``), or ``None`` (the default): rolled under forward-mode AD (the fused loop
+            with ``adjoint="forward"``), unrolled otherwise. Unrolled stages fuse with the vector
+            field into one kernel per stage (the fastest plain solve); rolled ones put the vector
+            field and its tangents into the compiled program once instead of once per stage: the
+            first ``jax.jacfwd`` of an M0 solve compiles 2-3x faster at the same run time
+            (docs/performance.md "Compile time"), while a plain M0 solve runs ~1.2x slower and a
+            reverse-mode gradient ~1.3x slower with them (``True`` there: a first gradient that
+            compiles in about half the time, for a script that takes few).
 
     The state must be a 1-D array. The Jacobian is by forward differences, not by AD: the
     step's derivatives then need no second derivatives of f (and for a W-method, whose order
@@ -234,6 +243,7 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
     sparsity: Sparsity | None = eqx.field(static=True, default=None)
     linear_solver: str = eqx.field(static=True, default="auto")
     autonomous: bool = eqx.field(static=True, default=False)
+    rolled_stages: bool | None = eqx.field(static=True, default=None)
 
     def __check_init__(self):
         if self.linear_solver not in LINEAR_SOLVERS:
@@ -267,10 +277,12 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
         # switching instant (diffrax.ClipStepSizeController's jump_ts) sees the input of its start
         t_stop = jnp.maximum(jnp.nextafter(t1, t0), t0)
         y1, err, D = self.rosenbrock_step(lambda t, y: terms.vf(t, y, args), t0, y0, t1 - t0, t_stop,
-                                          autonomous=self.autonomous, sparsity=self.sparsity)  # fmt: skip
+                                          autonomous=self.autonomous, sparsity=self.sparsity,
+                                          rolled=bool(self.rolled_stages))  # fmt: skip
         return y1, err, dict(y0=y0, y1=y1, D=jnp.stack(D)), None, diffrax.RESULTS.successful
 
-    def rosenbrock_step(self, f, t, z, h, t_stop, *, autonomous: bool, sparsity: Sparsity | None):
+    def rosenbrock_step(self, f, t, z, h, t_stop, *, autonomous: bool, sparsity: Sparsity | None,
+                        rolled: bool = False):  # fmt: skip
         """One step of size ``h`` from ``(t, z)``: ``(z_new, err, D)``.
 
         Args:
@@ -278,6 +290,7 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
             t_stop: the latest stage time (stages are clamped to ``[t, t_stop]``).
             autonomous: f does not depend on t within the step (df/dt is skipped).
             sparsity: the `Sparsity` of df/dz for the finite-difference Jacobian, or ``None``.
+            rolled: the stages as a loop over the tableau's rows (`rolled_stages`), else unrolled.
         Returns:
             the new state, the error estimate (same shape) and the three dense-output
             coefficient vectors (`dense_value`; a tuple, not stacked: the fused loop's kernels
@@ -289,6 +302,11 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
         n = z.shape[0]
         H = np.zeros((3, s))
         H[: tab.H.shape[0]] = tab.H
+        # One trace of the vector field serves every evaluation of the step (the Jacobian's, the
+        # stages'), and AD's linearisations of it, which JAX caches per traced program: the trace
+        # of a reverse-mode gradient of an M0 solve takes a third of the time. XLA inlines the
+        # call, so the compiled program is the same.
+        f = jax.jit(f)
         # (reusing f0 and J after a rejection, same t and z, was tried: no gain, the lax.cond
         # costs what the skipped evaluations save)
         f0, J = fd_jacobian(f, t, z, sparsity)
@@ -318,16 +336,34 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
             def solve(r):
                 return jax.scipy.linalg.lu_solve(lu, r)
 
-        # The stages are unrolled with the tableau's coefficients as Python constants: on the CPU
-        # a step costs the number of kernels it launches, and the stage sums then fuse with the
-        # vector field into one kernel per stage.
-        Ks = [solve(f0 + (float(tab.d[0]) * h) * ft)]
-        for i in range(1, s):
-            ti = jnp.clip(t + float(tab.c[i]) * h, t, t_stop)
-            r = f(ti, z + combine(tab.A[i, :i], Ks, z)) + combine(tab.C[i, :i], Ks, z) / h
-            if not autonomous and tab.d[i] != 0.0:
-                r = r + (float(tab.d[i]) * h) * ft
-            Ks.append(solve(r))
+        k0 = solve(f0 + (float(tab.d[0]) * h) * ft)
+        if rolled:
+            # one loop over the tableau's rows: the vector field appears once in the program
+            A, C, c, d = (jnp.asarray(x, dtype) for x in (tab.A, tab.C, tab.c, tab.d))
+
+            def stage(i, K):
+                ti = jnp.clip(t + c[i] * h, t, t_stop)
+                r = f(ti, z + A[i] @ K) + (C[i] @ K) / h
+                if not autonomous:
+                    r = r + (d[i] * h) * ft
+                return K.at[i].set(solve(r))
+
+            # rematerialised under reverse mode: the backward pass recomputes a stage instead of
+            # stacking its intermediate values per iteration (1.3x instead of 1.8x the unrolled
+            # gradient's run time); forward mode and plain solves are unaffected
+            K = jax.lax.fori_loop(1, s, jax.checkpoint(stage), jnp.zeros((s, n), dtype).at[0].set(k0))
+            Ks = [K[i] for i in range(s)]
+        else:
+            # The stages unrolled with the tableau's coefficients as Python constants: on the CPU
+            # a step costs the number of kernels it launches, and the stage sums then fuse with
+            # the vector field into one kernel per stage.
+            Ks = [k0]
+            for i in range(1, s):
+                ti = jnp.clip(t + float(tab.c[i]) * h, t, t_stop)
+                r = f(ti, z + combine(tab.A[i, :i], Ks, z)) + combine(tab.C[i, :i], Ks, z) / h
+                if not autonomous and tab.d[i] != 0.0:
+                    r = r + (float(tab.d[i]) * h) * ft
+                Ks.append(solve(r))
         if tab.M is None:
             err = Ks[s - 1]
             z_new = z + combine(tab.A[s - 1], Ks, z) + err

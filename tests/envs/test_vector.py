@@ -186,3 +186,42 @@ def test_clip_action_on_both_modes(mode):
         np.testing.assert_array_equal(o_w, o_b)
         np.testing.assert_array_equal(r_w, r_b)
         np.testing.assert_array_equal(te_w | tr_w, te_b | tr_b)
+
+
+@pytest.mark.slow
+def test_m0_vector_equals_single_envs_and_a_failing_lane_truncates_alone():
+    """M0 (the split scheme, the env's default): three vmapped envs equal three single envs step
+    for step; then a plant the solver cannot integrate (V_d = NaN) put into lane 1 only truncates
+    lane 1 with ``info["failure"]``, every lane's observation and reward stay finite, and lanes 0
+    and 2 go on exactly as their single envs (a failure does not leak across the batch: the
+    batched while loops run every lane to its own end)."""
+    import equinox as eqx
+
+    kw = dict(model="m0", action="discrete", episode_steps=50)  # the single env compiled by test_check_env
+    seeds = [5, 6, 7]
+    venv = ClutchVectorEnv(num_envs=3, autoreset_mode="same_step", **kw)
+    singles = [gymnasium.make("epcjax/ClutchM0-v0", **kw).unwrapped for _ in seeds]
+    obs_v, _ = venv.reset(seed=seeds)
+    for i, (env, s) in enumerate(zip(singles, seeds)):
+        _close(obs_v[i], env.reset(seed=s)[0])
+    actions = np.array([[3, 1, 0], [3, 5, 6], [2, 3, 4]], dtype=np.int32)  # fills, exhausts, holds
+    for a in actions[:-1]:
+        obs_v, r_v, _, tr_v, info_v = venv.step(a)
+        for i, env in enumerate(singles):
+            o, r, _, tr, info = env.step(int(a[i]))
+            _close(obs_v[i], o)
+            np.testing.assert_allclose(r_v[i], r, rtol=1e-6, atol=1e-9)
+            assert not tr_v[i] and not info_v["failure"][i] and not info["failure"]
+    state = venv.state
+    venv._state = eqx.tree_at(lambda s: s.plant.chamber.V_d, state, state.plant.chamber.V_d.at[1].set(np.nan))
+    a = actions[-1]
+    obs_v, r_v, te_v, tr_v, info_v = venv.step(a)
+    assert info_v["failure"].tolist() == [False, True, False]
+    assert tr_v.tolist() == [False, True, False] and not te_v.any()
+    assert np.all(np.isfinite(obs_v)) and np.all(np.isfinite(r_v)) and np.all(np.isfinite(info_v["final_obs"]))
+    assert np.isfinite(info_v["x_pst"]).all() and np.isfinite(info_v["p_ch"]).all()
+    for i in (0, 2):
+        o, r, _, tr, info = singles[i].step(int(a[i]))
+        _close(obs_v[i], o)
+        np.testing.assert_allclose(r_v[i], r, rtol=1e-6, atol=1e-9)
+        assert not info["failure"]

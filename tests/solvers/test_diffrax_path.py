@@ -41,19 +41,24 @@ def test_diffeqsolve_path_takes_the_fused_loops_steps(name, t1):
     assert int(fused.num_accepted) == int(other.num_accepted) and int(fused.num_rejected) == int(other.num_rejected)
     assert int(fused.num_steps) > 50  # a real solve, not a few steps
 
-    def scaled(a, b):
-        return float(np.max(np.abs(np.asarray(a.y - b.y)) / m.state_scale))
+    floor = round_off_floor(lambda y0: run(y0, fused_cfg).y, setup.y0, fused.y, m.state_scale)
+    err = float(np.max(np.abs(np.asarray(fused.y - other.y)) / m.state_scale))
+    assert 0.0 < floor < 1e-9, floor  # a real round-off floor, far below the tolerance
+    assert err <= 2.0 * floor, (err, floor)
 
-    y0 = np.asarray(setup.y0, dtype=float)
+
+def round_off_floor(run, y0, base, scale) -> float:
+    """How far the solve ``run(y0) -> ys`` moves when one nonzero component of ``y0`` moves by one
+    ulp (up and down, the largest scaled max difference against ``base``): the round-off floor
+    of two differently compiled programs of the same solve."""
+    y0 = np.asarray(y0, dtype=float)
     floor = 0.0
     for i in np.flatnonzero(y0):
         for direction in (np.inf, -np.inf):
             nudged = y0.copy()
             nudged[i] = np.nextafter(nudged[i], direction)
-            floor = max(floor, scaled(run(jnp.asarray(nudged), fused_cfg), fused))
-    err = scaled(fused, other)
-    assert 0.0 < floor < 1e-9, floor  # a real round-off floor, far below the tolerance
-    assert err <= 2.0 * floor, (err, floor)
+            floor = max(floor, float(np.max(np.abs(np.asarray(run(jnp.asarray(nudged)) - base)) / scale)))
+    return floor
 
 
 def _m2_setup():
@@ -72,7 +77,8 @@ def _m2_setup():
 
 def test_dense_output_is_the_fused_loops():
     """``SaveAt(dense=True)`` of a diffeqsolve with Rodas5P, evaluated at 301 times, equals the
-    fused loop's outputs there (both from the Rosenbrock dense output on the same steps)."""
+    fused loop's outputs there (both from the Rosenbrock dense output on the same steps), to
+    the round-off floor of the solve (`round_off_floor`)."""
     m2, setup, sched, scale, f, jumps = _m2_setup()
     t1 = 0.3
     ts = jnp.linspace(setup.t0, t1, 301)
@@ -81,11 +87,17 @@ def test_dense_output_is_the_fused_loops():
                               jnp.asarray(setup.y0) / scale, saveat=diffrax.SaveAt(dense=True),
                               stepsize_controller=ctrl, max_steps=100_000)  # fmt: skip
     dense = jax.vmap(sol.evaluate)(ts) * scale
-    ref = epcjax.solve(m2, setup.inputs, setup.y0, t1, t0=setup.t0, ts=ts,
-                       config=epcjax.SolverConfig(step_control=StepControl(save_window=512)))  # fmt: skip
+    cfg = epcjax.SolverConfig(step_control=StepControl(save_window=512))
+
+    def fused(y0):
+        return epcjax.solve(m2, setup.inputs, y0, t1, t0=setup.t0, ts=ts, config=cfg)
+
+    ref = fused(setup.y0)
     assert int(sol.stats["num_accepted_steps"]) == int(ref.num_accepted)
     err = np.max(np.abs(np.asarray(dense - ref.y) / m2.state_scale))
-    assert err < 1e-9, err
+    floor = round_off_floor(lambda y0: fused(y0).y, setup.y0, ref.y, m2.state_scale)
+    assert 0.0 < floor < 1e-8, floor
+    assert err <= 2.0 * floor, (err, floor)
     # and the dense output is an interpolant, not the nodes only: mid-step values differ from
     # linear interpolation of the saved nodes by more than the tolerance on this solve
     lin = np.interp(np.asarray(ts), np.asarray(ts[::10]), np.asarray(ref.y[::10, 2]))

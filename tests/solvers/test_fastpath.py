@@ -185,6 +185,35 @@ def test_derivatives_forward_and_reverse(solver):
     assert np.allclose(g, S[:, 1, :].sum(axis=0), rtol=1e-6)
 
 
+@pytest.mark.parametrize("solver", [epcjax.Rodas5P, epcjax.ROS34PW2])
+def test_rolled_stages_are_the_unrolled_method(solver):
+    """The stages as one loop over the tableau's rows (`AbstractRosenbrock.rolled_stages`, the
+    forward-mode default) compute the same method as the unrolled stages: on M1 clutching the
+    same accepted and rejected steps, the trajectory and its S(t) for two parameters (jacfwd)
+    equal to round-off (the two programs sum the stage terms in a different order; any wrong
+    coefficient or stage time would move them by the tolerance, 1e-6, or more)."""
+    m1 = epcjax.make_model("m1")
+    setup = epcjax.get_scenario("clutching").setup("m1")
+    names = ("A_pst", "V_d")
+
+    def run(rolled: bool):
+        def traj(lam):
+            p = epcjax.params.replace(m1.params, **dict(zip(names, lam)))
+            cfg = epcjax.SolverConfig(solver=solver(rolled_stages=rolled), adjoint="forward")
+            tr = epcjax.solve(eqx.tree_at(lambda m: m.params, m1, p), setup.inputs, setup.y0, 0.3, n_save=31,
+                              config=cfg, throw=False)  # fmt: skip
+            return tr.y, tr
+        lam0 = jnp.asarray([float(epcjax.params.get(m1.params, k)) for k in names])
+        S, tr = _jit(jax.jacfwd(traj, has_aux=True))(lam0)
+        return np.asarray(S), tr
+
+    (S_r, tr_r), (S_u, tr_u) = run(True), run(False)
+    assert int(tr_r.num_accepted) == int(tr_u.num_accepted) > 30 and int(tr_r.num_rejected) == int(tr_u.num_rejected)
+    assert np.max(np.abs(np.asarray(tr_r.y - tr_u.y)) / m1.state_scale) < 1e-9
+    assert np.max(np.abs(S_r - S_u)) <= 1e-7 * np.max(np.abs(S_u))
+    assert np.max(np.abs(S_u)) > 0.0
+
+
 def _vdp_rhs(t_start, t_stop):
     return lambda t, z: jnp.stack([z[1], 2.0 * (1.0 - z[0] ** 2) * z[1] - z[0] + jnp.sin(t)])
 

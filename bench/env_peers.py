@@ -1,0 +1,287 @@
+"""The M0 env against the loop a user would otherwise write: CVODES over 5 ms PWM intervals.
+
+    python bench/env_peers.py [--rounds 3] [--steps 100] [--batches 64 256 1024] [--accuracy-steps 40]
+
+Throughput, one process, every round running each contender once in turn (so that they share the
+machine's load of that moment; the ratio is the median of the per-round ratios):
+
+* the peer: `peers.CvodesEnvLoop` (CasADi CVODES, rtol = atol = 1e-4 on the scaled states as in
+  the env, re-initialised at every switch-off instant) stepping ``--steps`` intervals of random
+  duties in [0, 1]^4 with the IC1 projection;
+* ``gymnasium.make("epcjax/ClutchM0-v0")`` stepped one interval at a time, the same duties;
+* ``gymnasium.make_vec("epcjax/ClutchM0-v0", num_envs=N, vectorization_mode="vector_entry_point")``
+  for each N of ``--batches``, random duties, N env steps per call.
+
+The envs run their defaults (the split scheme at rtol = atol = 1e-4, auto-reset; the reset's cost is
+in the figures as in any training loop). Accuracy: ``--accuracy-steps`` intervals of random duties
+from the env's initial state, the env and the CVODES loop at 1e-4 against CVODES at 1e-9 (x_pst and
+p_ch at every interval end). Targets (issue "the M0 environment ten times ahead of a CVODES loop"):
+make_vec at batch >= 256 at least 10x the loop, a single env at least 1x. Writes
+bench/results/env_peers.{json,md}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+
+import peers
+from _common import machine, write
+
+ENV_ID = "epcjax/ClutchM0-v0"
+
+
+def cvodes_rate(loop: peers.CvodesEnvLoop, y0, duties) -> float:
+    y = np.asarray(y0, float)
+    t = time.perf_counter()
+    for d in duties:
+        y = loop.step(y, d)
+    return len(duties) / (time.perf_counter() - t)
+
+
+def single_rate(env, duties) -> float:
+    t = time.perf_counter()
+    for d in duties:
+        _, _, te, tr, _ = env.step(d)
+        if te or tr:
+            env.reset()
+    return len(duties) / (time.perf_counter() - t)
+
+
+def vector_rate(env, actions) -> float:
+    t = time.perf_counter()
+    for a in actions:
+        env.step(a)
+    return actions.shape[0] * actions.shape[1] / (time.perf_counter() - t)
+
+
+def accuracy(n_steps: int, seeds: list[int], cvodes_tols: list[float], env_tols: list[float]) -> dict:
+    """Each env tolerance and each CVODES loop tolerance against CVODES at 1e-9, over ``n_steps``
+    intervals of random duties from the env's initial state of each seed: max |error| of x_pst
+    and p_ch at the interval ends."""
+    import gymnasium as gym
+
+    from epcjax.solvers import interval_config
+
+    err = {f"env@{t:g}": [0.0, 0.0] for t in env_tols} | {f"cvodes@{t:g}": [0.0, 0.0] for t in cvodes_tols}
+    ranges = []
+    for seed in seeds:
+        duties = np.random.default_rng(1000 + seed).uniform(0.0, 1.0, (n_steps, 4))
+        env = gym.make(ENV_ID, episode_steps=n_steps + 10)
+        env.reset(seed=seed)
+        y0 = np.asarray(env.unwrapped.state.y)[:16]
+        ref_loop = peers.CvodesEnvLoop(rtol=1e-9, atol=1e-9)
+        y, ref = y0.copy(), []
+        for d in duties:
+            y = ref_loop.step(y, d)
+            ref.append((y[15], y[13]))
+        ref = np.asarray(ref)
+        ranges.append((ref[:, 0].min(), ref[:, 0].max(), ref[:, 1].min(), ref[:, 1].max()))
+        for tol in env_tols:
+            env = gym.make(ENV_ID, episode_steps=n_steps + 10, config=interval_config(stiff=True, tol=tol))
+            env.reset(seed=seed)
+            got = np.asarray([(float(i["x_pst"]), float(i["p_ch"])) for i in (env.step(d)[4] for d in duties)])
+            e = err[f"env@{tol:g}"]
+            e[0], e[1] = max(e[0], np.max(np.abs(got[:, 0] - ref[:, 0]))), max(e[1], np.max(np.abs(got[:, 1] - ref[:, 1])))
+        for tol in cvodes_tols:
+            loop, y, got = peers.CvodesEnvLoop(rtol=tol, atol=tol), y0.copy(), []
+            for d in duties:
+                y = loop.step(y, d)
+                got.append((y[15], y[13]))
+            got = np.asarray(got)
+            e = err[f"cvodes@{tol:g}"]
+            e[0], e[1] = max(e[0], np.max(np.abs(got[:, 0] - ref[:, 0]))), max(e[1], np.max(np.abs(got[:, 1] - ref[:, 1])))
+    rg = np.asarray(ranges)
+    return {"steps": n_steps, "seeds": seeds,
+            "x_pst_max_um": {k: float(v[0] * 1e6) for k, v in err.items()},
+            "p_ch_max_pa": {k: float(v[1]) for k, v in err.items()},
+            "x_pst_range_mm": [float(rg[:, 0].min() * 1e3), float(rg[:, 1].max() * 1e3)],
+            "p_ch_range_bar": [float(rg[:, 2].min() / 1e5), float(rg[:, 3].max() / 1e5)]}  # fmt: skip
+
+
+def parts(n: int, seed: int, rounds: int = 5) -> dict:
+    """Where a make_vec step's time goes at batch ``n``: the whole vector step against the split
+    interval alone (vmapped over the same states and duties), and the solver steps per lane of the
+    valve and chamber blocks (the vmapped loops run until their slowest lane is done)."""
+    import jax
+    import jax.numpy as jnp
+
+    from envs.actions import pwm_command
+    from envs.vector import ClutchVectorEnv
+    from epcjax.solvers import split_interval
+
+    rng = np.random.default_rng(seed)
+    env = ClutchVectorEnv(num_envs=n, model="m0")
+    env.reset(seed=seed)
+    for _ in range(5):
+        env.step(rng.uniform(0, 1, (n, 4)))
+    state, acts = env.state, rng.uniform(0, 1, (n, 4))
+    plant = env.core.plant_model(jax.tree_util.tree_map(lambda x: x[0], state.plant), env.params.smoothing)
+    duty = np.stack([peers.project_ic1(a) for a in acts])
+    cmd = pwm_command(jnp.asarray(duty))
+
+    def one(y, on, t_off):
+        y1, fine = split_interval(plant, on, t_off, y, peers.TS, config=env.params.config, meters=True)
+        return y1, fine["valve_steps"], fine["chamber_steps"]
+
+    split = jax.jit(jax.vmap(one))
+    out = jax.block_until_ready(split(state.y, cmd.on, cmd.t_off))
+
+    def median_time(fn):
+        ts = []
+        for _ in range(rounds):
+            t = time.perf_counter()
+            jax.block_until_ready(fn())
+            ts.append(time.perf_counter() - t)
+        return statistics.median(ts)
+
+    def env_step():
+        env._state = state
+        return env.step(acts)[0]
+
+    t_env = median_time(env_step)
+    t_split = median_time(lambda: split(state.y, cmd.on, cmd.t_off))
+    vs, cs = np.asarray(out[1]), np.asarray(out[2])
+    return {"batch": n, "env_step_s": t_env, "split_s": t_split, "split_share": t_split / t_env,
+            "valve_steps_mean": float(vs.mean()), "valve_steps_max": int(vs.max()),
+            "chamber_steps_mean": float(cs.mean()), "chamber_steps_max": int(cs.max())}  # fmt: skip
+
+
+def main(argv=None) -> dict:
+    import gymnasium as gym
+
+    import epcjax  # noqa: F401  (registers the env ids, float64)
+    from epcjax.solvers import interval_config
+
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--steps", type=int, default=100, help="intervals per round for the loop and the single env")
+    ap.add_argument("--batches", type=int, nargs="+", default=[64, 256, 1024])
+    ap.add_argument("--calls", type=int, default=4, help="make_vec steps per round and batch")
+    ap.add_argument("--cvodes-tols", type=float, nargs="+", default=[1e-4, 1e-5, 1e-6])
+    ap.add_argument("--loose-tol", type=float, default=1e-3,
+                    help="also run the single env and make_vec at 256 at this tolerance (0: not)")
+    ap.add_argument("--accuracy-steps", type=int, default=40)
+    ap.add_argument("--accuracy-seeds", type=int, default=3)
+    ap.add_argument("--parts-batch", type=int, default=256, help="where the time goes at this batch (0: skip)")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    rng = np.random.default_rng(args.seed)
+    env_tols = [1e-4] + ([args.loose_tol] if args.loose_tol else [])
+
+    # contenders: (key, kind, batch, tolerance, object)
+    cont = []
+    for tol in args.cvodes_tols:
+        cont.append((f"cvodes@{tol:g}", "cvodes", 1, tol, peers.CvodesEnvLoop(rtol=tol, atol=tol)))
+    for tol in env_tols:
+        env = gym.make(ENV_ID, config=interval_config(stiff=True, tol=tol))
+        env.reset(seed=args.seed)
+        cont.append((f"single@{tol:g}", "single", 1, tol, env))
+    for n in args.batches:
+        for tol in env_tols if n == 256 else [1e-4]:
+            v = gym.make_vec(ENV_ID, num_envs=n, vectorization_mode="vector_entry_point",
+                             config=interval_config(stiff=True, tol=tol))  # fmt: skip
+            v.reset(seed=args.seed)
+            cont.append((f"vec{n}@{tol:g}", "vec", n, tol, v))
+    y0 = np.asarray(cont[len(args.cvodes_tols)][4].unwrapped.state.y)[:16]
+
+    def rate(kind, obj, n, duties):
+        if kind == "cvodes":
+            return cvodes_rate(obj, y0, duties)
+        if kind == "single":
+            return single_rate(obj, duties)
+        return vector_rate(obj, rng.uniform(0, 1, (args.calls, n, 4)))
+
+    for key, kind, n, tol, obj in cont:  # compile / warm up before the clock starts
+        if kind == "vec":
+            vector_rate(obj, rng.uniform(0, 1, (1, n, 4)))
+        else:
+            rate(kind, obj, n, rng.uniform(0, 1, (3, 4)))
+    base = f"cvodes@{args.cvodes_tols[0]:g}"
+    rates = {c[0]: [] for c in cont}
+    for rnd in range(args.rounds):
+        duties = rng.uniform(0, 1, (args.steps, 4))
+        for key, kind, n, tol, obj in cont:
+            rates[key].append(rate(kind, obj, n, duties))
+        print(f"round {rnd + 1}/{args.rounds}:", {k: round(v[-1], 1) for k, v in rates.items()}, flush=True)
+    acc = accuracy(args.accuracy_steps, list(range(args.accuracy_seeds)), args.cvodes_tols, env_tols)
+    where = parts(args.parts_batch, args.seed) if args.parts_batch else None
+    rows = []
+    for key, kind, n, tol, obj in cont:
+        vals = rates[key]
+        ratios = [v / c for v, c in zip(vals, rates[base])]
+        rows.append({"run": key, "kind": kind, "batch": n, "tol": tol, "env_steps_per_s": statistics.median(vals),
+                     "rates": vals, "ratio_vs_cvodes": statistics.median(ratios), "ratios": ratios,
+                     "x_pst_max_um": acc["x_pst_max_um"].get(key.replace(f"vec{n}", "env").replace("single", "env")),
+                     "p_ch_max_pa": acc["p_ch_max_pa"].get(key.replace(f"vec{n}", "env").replace("single", "env"))})  # fmt: skip
+    # the loosest CVODES tolerance at least as accurate as the env's default (x_pst and p_ch)
+    e_x, e_p = acc["x_pst_max_um"]["env@0.0001"], acc["p_ch_max_pa"]["env@0.0001"]
+    matched = next((f"cvodes@{t:g}" for t in sorted(args.cvodes_tols, reverse=True)
+                    if acc["x_pst_max_um"][f"cvodes@{t:g}"] <= e_x and acc["p_ch_max_pa"][f"cvodes@{t:g}"] <= e_p), None)  # fmt: skip
+    for r in rows:
+        if matched:
+            r["ratio_vs_matched_cvodes"] = statistics.median([v / c for v, c in zip(r["rates"], rates[matched])])
+    targets = {}
+    for r in rows:
+        if r["tol"] != 1e-4:
+            continue
+        if r["kind"] == "single":
+            targets[f"a single M0 env >= 1x the CVODES env loop at {args.cvodes_tols[0]:g}"] = r["ratio_vs_cvodes"] >= 1.0
+        elif r["kind"] == "vec" and r["batch"] >= 256:
+            targets[f"make_vec at batch {r['batch']} >= 10x the CVODES env loop at {args.cvodes_tols[0]:g}"] = (
+                r["ratio_vs_cvodes"] >= 10.0)  # fmt: skip
+    calls = next(c[4].calls for c in cont if c[0] == base)
+    payload = {"machine": machine(), "args": vars(args), "rows": rows, "accuracy": acc, "targets": targets,
+               "base": base, "matched_cvodes": matched, "parts": where,
+               "cvodes_calls_per_step": calls / (args.rounds * args.steps + 3)}  # fmt: skip
+    write("env_peers", payload, render(payload))
+    return payload
+
+
+def _label(r: dict) -> str:
+    if r["kind"] == "cvodes":
+        return f"CVODES env loop (CasADi), rtol = atol {r['tol']:g}"
+    if r["kind"] == "single":
+        return f"gymnasium.make, one env, {r['tol']:g}"
+    return f"gymnasium.make_vec, {r['batch']} envs, {r['tol']:g}"
+
+
+def render(p: dict) -> str:
+    mm, a = p["machine"], p["accuracy"]
+    matched = p["matched_cvodes"]
+    L = [f"The M0 env against a CVODES env loop ({p['args']['rounds']} rounds, each contender once per round; "
+         f"{mm['cpu']}, {mm['cores']} cores (shared), load {mm['load_avg_1min']}, {mm['date']}). "
+         "`python bench/env_peers.py`", "",
+         f"Errors: max over {len(a['seeds'])} runs of {a['steps']} intervals of random duties from the env's initial "
+         f"state, at the interval ends, against CVODES at 1e-9 (x_pst {a['x_pst_range_mm'][0]:.2f}.."
+         f"{a['x_pst_range_mm'][1]:.2f} mm, p_ch {a['p_ch_range_bar'][0]:.2f}..{a['p_ch_range_bar'][1]:.2f} bar). "
+         f"Ratios: medians of the per-round ratios against the CVODES loop at {p['base'].split('@')[1]} (the yardstick)"
+         + (f" and against the loosest CVODES loop at least as accurate as the env's default ({matched})." if matched
+            else "; no CVODES tolerance run was as accurate as the env's default."), "",
+         "| run | env steps/s | x_pst error [um] | p_ch error [Pa] | x CVODES 1e-4 | x CVODES at the env's accuracy |",
+         "|---|---|---|---|---|---|"]  # fmt: skip
+    for r in p["rows"]:
+        m = r.get("ratio_vs_matched_cvodes")
+        L.append(f"| {_label(r)} | {r['env_steps_per_s']:.0f} | {r['x_pst_max_um']:.2f} | {r['p_ch_max_pa']:.0f} | "
+                 f"{r['ratio_vs_cvodes']:.2f} | {'-' if m is None else f'{m:.2f}'} |")  # fmt: skip
+    L += ["", f"CVODES calls per interval: {p['cvodes_calls_per_step']:.2f}.", ""]
+    w = p.get("parts")
+    if w:
+        lock = w["valve_steps_max"] / w["valve_steps_mean"]
+        L += [f"Where a make_vec step's time goes at batch {w['batch']}: the step {w['env_step_s'] * 1e3:.0f} ms, the "
+              f"split interval alone (vmapped, same states and duties) {w['split_s'] * 1e3:.0f} ms "
+              f"({100 * w['split_share']:.0f} %). Solver steps per lane: valve blocks {w['valve_steps_mean']:.1f} on "
+              f"average, {w['valve_steps_max']} for the slowest of {4 * w['batch']}; chamber block "
+              f"{w['chamber_steps_mean']:.1f} / {w['chamber_steps_max']}. The vmapped loops run to their slowest "
+              f"lane, so every lane pays {lock:.1f}x its own valve steps: a scheme that did only each lane's own "
+              f"steps would bound the step at {100 * (1 - w['split_share'] + w['split_share'] / lock):.0f} % of "
+              "today's.", ""]  # fmt: skip
+    L += [f"- {k}: {'met' if v else 'NOT met'}" for k, v in p["targets"].items()] + [""]
+    return "\n".join(L) + "\n"
+
+
+if __name__ == "__main__":
+    main()
