@@ -9,10 +9,12 @@ import jax
 from epcjax.solvers import CPU_COMPILER_OPTIONS as CPU_OPTIONS  # one table for the package
 
 
-# XLA's backend (LLVM) optimisation off: a shorter compile at slower steps, for short runs whose
-# time is mostly compilation (``fast_compile=True`` of `training.apg.train_apg`,
-# `training.ppo.train_ppo`, the tests; docs/rl.md has the figures).
-FAST_COMPILE_OPTIONS = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+# XLA's backend (LLVM) optimisation at level 1 without its expensive passes: a shorter compile at
+# slower steps, for short runs whose time is mostly compilation (``fast_compile=True`` of
+# `training.apg.train_apg`, `training.ppo.train_ppo`, the tests; docs/rl.md has the figures).
+# Not level 0: at level 0 XLA's CPU code reports solver failures that the same program at any
+# other level does not (M1 env rollouts truncated at their 7th step; tests/envs/test_env_jit.py).
+FAST_COMPILE_OPTIONS = {"xla_backend_optimization_level": 1, "xla_llvm_disable_expensive_passes": True}
 
 
 def jit(fn, fast_compile: bool = False, **kw):

@@ -99,7 +99,7 @@ def train_apg(model: str = "m2", out_dir=None, iterations: int = 200, batch: int
     has not jumped within the last ``band_settle`` seconds (`band_cost`): the +/-5 % band that
     Section 5.6's T_k and the step times require the piston to enter and keep, which the
     |e| reward alone trades for anticipating the next jump. ``fast_compile``
-    compiles the update and the evaluation with XLA's backend optimisation off
+    compiles the update and the evaluation with XLA's backend optimisation reduced
     (`envs.jit.FAST_COMPILE_OPTIONS`: a shorter compile, slower updates; for short runs)."""
     from tqdm.auto import tqdm
 

@@ -66,7 +66,7 @@ def train_ppo(env_id: str = "epcjax/ClutchM1-v0", out_dir=None, total_timesteps:
     iterations) must be integers >= 1 (ValueError otherwise); ``chunk_steps`` is rounded down to
     a whole number (at least one) of iterations of ``num_envs * num_steps`` steps, and the run
     to a whole number of chunks (``meta["total_timesteps"]``). ``fast_compile`` compiles the
-    chunk with XLA's backend optimisation off (`envs.jit.FAST_COMPILE_OPTIONS`; for short runs).
+    chunk with XLA's backend optimisation reduced (`envs.jit.FAST_COMPILE_OPTIONS`; for short runs).
     ``bootstrap_truncated``: `training.timelimit_ppo.TimeLimitPPO` (True) or `rejax.PPO`
     (False: ``done = terminated | truncated`` ends every value target)."""
     cfg = dict(PPO_DEFAULTS)

@@ -165,8 +165,8 @@ def test_bad_arguments_raise(models):
 
 def test_reverse_mode_gradient_matches_finite_differences(intervals, split_fn):
     """d sum p_ch(Ts) / d p_ch(0) through the split interval on vmapped lanes that take different
-    step counts: reverse mode (the checkpointed loops, the default adjoint; compiled with XLA's
-    backend optimisation off, it is mostly compilation) against central finite differences of
+    step counts: reverse mode (the checkpointed loops, the default adjoint; compiled with XLA's reduced
+    backend optimisation, it is mostly compilation) against central finite differences of
     the forward solve, and finite (the NaN case of vmapped reverse mode, test_fastpath.py)."""
     from envs.jit import jit
 
