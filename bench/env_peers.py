@@ -58,6 +58,21 @@ def vector_rate(env, actions) -> float:
     return actions.shape[0] * actions.shape[1] / (time.perf_counter() - t)
 
 
+def _loop_outputs(loop: peers.CvodesEnvLoop, y0, duties) -> np.ndarray:
+    """(x_pst [m], p_ch [Pa]) at each interval end of ``loop`` stepped from ``y0`` through ``duties``."""
+    y, out = np.asarray(y0, float), []
+    for d in duties:
+        y = loop.step(y, d)
+        out.append((y[15], y[13]))
+    return np.asarray(out)
+
+
+def _worst(e: list, got: np.ndarray, ref: np.ndarray) -> None:
+    """Raise the running maxima ``e`` [x_pst, p_ch] to the errors of ``got`` against ``ref``
+    (both (steps, 2): x_pst [m], p_ch [Pa])."""
+    e[:] = np.maximum(e, np.max(np.abs(got - ref), axis=0)).tolist()
+
+
 def accuracy(n_steps: int, seeds: list[int], cvodes_tols: list[float], env_tols: list[float]) -> dict:
     """Each env tolerance and each CVODES loop tolerance against CVODES at 1e-9, over ``n_steps``
     intervals of random duties from the env's initial state of each seed: max |error| of x_pst
@@ -66,34 +81,23 @@ def accuracy(n_steps: int, seeds: list[int], cvodes_tols: list[float], env_tols:
 
     from epcjax.solvers import interval_config
 
-    err = {f"env@{t:g}": [0.0, 0.0] for t in env_tols} | {f"cvodes@{t:g}": [0.0, 0.0] for t in cvodes_tols}
+    err = {_accuracy_key(k, t): [0.0, 0.0] for k, tols in (("env", env_tols), ("cvodes", cvodes_tols)) for t in tols}
     ranges = []
     for seed in seeds:
         duties = np.random.default_rng(1000 + seed).uniform(0.0, 1.0, (n_steps, 4))
         env = gym.make(ENV_ID, episode_steps=n_steps + 10)
         env.reset(seed=seed)
         y0 = np.asarray(env.unwrapped.state.y)[:16]
-        ref_loop = peers.CvodesEnvLoop(rtol=1e-9, atol=1e-9)
-        y, ref = y0.copy(), []
-        for d in duties:
-            y = ref_loop.step(y, d)
-            ref.append((y[15], y[13]))
-        ref = np.asarray(ref)
+        ref = _loop_outputs(peers.CvodesEnvLoop(rtol=1e-9, atol=1e-9), y0, duties)
         ranges.append((ref[:, 0].min(), ref[:, 0].max(), ref[:, 1].min(), ref[:, 1].max()))
         for tol in env_tols:
             env = gym.make(ENV_ID, episode_steps=n_steps + 10, config=interval_config(stiff=True, tol=tol))
             env.reset(seed=seed)
             got = np.asarray([(float(i["x_pst"]), float(i["p_ch"])) for i in (env.step(d)[4] for d in duties)])
-            e = err[f"env@{tol:g}"]
-            e[0], e[1] = max(e[0], np.max(np.abs(got[:, 0] - ref[:, 0]))), max(e[1], np.max(np.abs(got[:, 1] - ref[:, 1])))
+            _worst(err[_accuracy_key("env", tol)], got, ref)
         for tol in cvodes_tols:
-            loop, y, got = peers.CvodesEnvLoop(rtol=tol, atol=tol), y0.copy(), []
-            for d in duties:
-                y = loop.step(y, d)
-                got.append((y[15], y[13]))
-            got = np.asarray(got)
-            e = err[f"cvodes@{tol:g}"]
-            e[0], e[1] = max(e[0], np.max(np.abs(got[:, 0] - ref[:, 0]))), max(e[1], np.max(np.abs(got[:, 1] - ref[:, 1])))
+            _worst(err[_accuracy_key("cvodes", tol)], _loop_outputs(peers.CvodesEnvLoop(rtol=tol, atol=tol), y0, duties),
+                   ref)  # fmt: skip
     rg = np.asarray(ranges)
     return {"steps": n_steps, "seeds": seeds,
             "x_pst_max_um": {k: float(v[0] * 1e6) for k, v in err.items()},
@@ -186,7 +190,7 @@ def main(argv=None) -> dict:
                              config=interval_config(stiff=True, tol=tol))  # fmt: skip
             v.reset(seed=args.seed)
             cont.append((f"vec{n}@{tol:g}", "vec", n, tol, v))
-    y0 = np.asarray(cont[len(args.cvodes_tols)][4].unwrapped.state.y)[:16]
+    y0 = np.asarray(next(c[4] for c in cont if c[1] == "single").unwrapped.state.y)[:16]  # the loop's start
 
     def rate(kind, obj, n, duties):
         if kind == "cvodes":
@@ -215,8 +219,8 @@ def main(argv=None) -> dict:
         ratios = [v / c for v, c in zip(vals, rates[base])]
         rows.append({"run": key, "kind": kind, "batch": n, "tol": tol, "env_steps_per_s": statistics.median(vals),
                      "rates": vals, "ratio_vs_cvodes": statistics.median(ratios), "ratios": ratios,
-                     "x_pst_max_um": acc["x_pst_max_um"].get(key.replace(f"vec{n}", "env").replace("single", "env")),
-                     "p_ch_max_pa": acc["p_ch_max_pa"].get(key.replace(f"vec{n}", "env").replace("single", "env"))})  # fmt: skip
+                     "x_pst_max_um": acc["x_pst_max_um"][_accuracy_key(kind, tol)],
+                     "p_ch_max_pa": acc["p_ch_max_pa"][_accuracy_key(kind, tol)]})  # fmt: skip
     # the loosest CVODES tolerance at least as accurate as the env's default (x_pst and p_ch)
     e_x, e_p = acc["x_pst_max_um"]["env@0.0001"], acc["p_ch_max_pa"]["env@0.0001"]
     matched = next((f"cvodes@{t:g}" for t in sorted(args.cvodes_tols, reverse=True)
@@ -239,6 +243,11 @@ def main(argv=None) -> dict:
                "cvodes_calls_per_step": calls / (args.rounds * args.steps + 3)}  # fmt: skip
     write("env_peers", payload, render(payload))
     return payload
+
+
+def _accuracy_key(kind: str, tol: float) -> str:
+    """The row of `accuracy` a contender's errors are in (every env at one tolerance shares one)."""
+    return f"{'cvodes' if kind == 'cvodes' else 'env'}@{tol:g}"
 
 
 def _label(r: dict) -> str:

@@ -49,10 +49,9 @@ def enable_compile_cache(path) -> bool:
     return True
 
 
-def compile_cache_dir():
+def compile_cache_dir() -> Path:
     """Where the package's cache lives: ``$EPCJAX_CACHE_DIR``, else ``$XDG_CACHE_HOME/epcjax/jax``,
-    else ``~/.cache/epcjax/jax`` (a `pathlib.Path`)."""
-
+    else ``~/.cache/epcjax/jax``."""
     if os.environ.get("EPCJAX_CACHE_DIR"):
         return Path(os.environ["EPCJAX_CACHE_DIR"]).expanduser()
     base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
@@ -62,11 +61,10 @@ def compile_cache_dir():
 def compile_cache_enabled(flag_off: bool = False) -> bool:
     """False where ``flag_off`` (the command line's ``--no-compile-cache``) or
     ``$EPCJAX_COMPILE_CACHE`` is 0/false/no/off."""
-
     return not flag_off and os.environ.get("EPCJAX_COMPILE_CACHE", "1").strip().lower() not in OFF_VALUES
 
 
-def configure_compile_cache(flag_off: bool = False, *, at_import: bool = False):
+def configure_compile_cache(flag_off: bool = False, *, at_import: bool = False) -> Path | str | None:
     """Turn JAX's persistent compilation cache on in `compile_cache_dir` (returns the folder) or,
     where `compile_cache_enabled` says no, off (returns None).
 

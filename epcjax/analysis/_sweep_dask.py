@@ -22,8 +22,8 @@ import uuid
 
 import numpy as np
 
-from ..models.base import PlantModel
 from ..compile_cache import enable_compile_cache
+from ..models.base import PlantModel
 from ..solvers import SolverConfig
 from ._sweep_plan import solve_chunk
 from ._sweep_store import open_store

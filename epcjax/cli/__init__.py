@@ -12,7 +12,7 @@ Errors (`epcjax.cli._common`): bad input ends in one line ``epcjax <command>: er
 stderr and exit status 2 (a `SystemExit`); a failure during the run keeps its traceback. Every
 command takes ``--debug`` (or set ``EPCJAX_DEBUG=1``) to print the traceback of input errors as
 well, and ``--no-compile-cache`` (or ``EPCJAX_COMPILE_CACHE=0``) to run without JAX's
-persistent compilation cache (`epcjax.cli._cache`).
+persistent compilation cache (`epcjax.compile_cache`, which ``import epcjax`` turns on).
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ from importlib.metadata import entry_points
 from ._common import (CommandError, UsageError, check_output_dir, existing_dir, existing_file, float_in, int_at_least,
                       message_of, nonnegative_float, positive_float, staged_output, unit_fraction, user_input)  # fmt: skip
 
-from ._cache import cache_dir as compile_cache_dir
+from ..compile_cache import compile_cache_dir, configure_compile_cache
 
 ENTRY_POINT_GROUP = "epcjax.commands"
 
@@ -102,9 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 0
-    from ._cache import configure
-
-    configure(flag_off=args.no_compile_cache)
+    configure_compile_cache(flag_off=args.no_compile_cache)
     try:
         return int(args.func(args) or 0)
     except CommandError:
