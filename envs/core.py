@@ -36,7 +36,7 @@ from .observations import IdealSensor, Sensor, UniformNoise, meas_dict, meas_vec
 from .params import MODELS, TS, EnvParams, EnvState, fast_config
 from .randomisation import DomainRandomisation, NominalPlant, PlantSampler, episode_length, episode_reference
 from .randomisation import initial_stroke
-from .rewards import actuations, load_air, reward, tracking_error
+from .rewards import actuations, band_excess, load_air, reward, tracking_error
 
 # the names of the env's surface that callers import from `envs.core`
 from .actions import action_of_flow, flow_to_duty, signed_to_duty  # noqa: F401
@@ -258,7 +258,7 @@ class ClutchCore(Environment):
         e = tracking_error(state.ref, t1, x1)
         n_act = actuations(state.on, state.t_off, cmd.on)
         air = load_air(y1[n:] - state.y[n:])
-        r, terms = reward(e, n_act, air, ic1, params)
+        r, terms = reward(e, n_act, air, ic1, params, band_excess(state.ref, t1, x1))
         # next observation
         k1 = state.k + 1
         meas = self.sensor(plant, y1, key, params)

@@ -58,6 +58,8 @@ class EnvParams(eqx.Module):
         w_act: cost per valve actuation (R7) [-].
         w_air: cost per gram of air through the load valves (R8) [1/g].
         w_ic1: cost per IC1 projection [-].
+        w_band: cost per unit of `envs.rewards.band_excess` (|e| beyond 4 % of X100 once the
+            reference has settled for 0.3 s: the Section 5.6 band) per step [-]; 0 = off.
         max_steps: episode length in control intervals (5 ms each) [-].
         ref_mode: 0 random family, 1 step test, 2 engagement test, 3 ``custom_ref``.
         custom_ref: the reference of ref_mode 3 (a `Reference` with `N_SEGMENTS` segments).
@@ -81,6 +83,7 @@ class EnvParams(eqx.Module):
     w_act: Float[Array, ""] = _leaf(0.02)
     w_air: Float[Array, ""] = _leaf(1.0)
     w_ic1: Float[Array, ""] = _leaf(0.1)
+    w_band: Float[Array, ""] = _leaf(0.0)
     max_steps: Int[Array, ""] = _ileaf(300)
     ref_mode: Int[Array, ""] = _ileaf(0)
     custom_ref: Reference = eqx.field(default_factory=step_test)
@@ -101,7 +104,7 @@ class EnvParams(eqx.Module):
         def concrete(name):
             return is_concrete(getattr(self, name))
 
-        for name in ("w_track", "w_pos", "w_act", "w_air", "w_ic1", "noise", "x0_jitter"):
+        for name in ("w_track", "w_pos", "w_act", "w_air", "w_ic1", "w_band", "noise", "x0_jitter"):
             if not concrete(name):
                 continue
             v = np.asarray(getattr(self, name))

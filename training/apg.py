@@ -40,32 +40,16 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from envs.rewards import BAND, BAND_SETTLE, band_excess  # the env's band (BAND, BAND_SETTLE re-exported)
+
 from .common import check_int, check_real, jsonable, write_csv
 from .configs import env_config  # re-exported: the default env keywords, `training.apg.env_config`
 from .policy import MLPPolicy, partition_weights, save
 
 
-# The band of Section 5.6 (+/-5 % of X100; the cost starts at 4 % to keep a margin) and the time
-# after a jump of the reference before the band is required (T1..T6 <= 0.10..0.40 s; SMC3's
-# T_k on M0: docs/rl.md, "Benchmark on M0").
-BAND = 0.04
-BAND_SETTLE = 0.3
-# a change of the reference by more than this (fraction of X100) within band_settle is a jump (the
-# test ramps change 20 % in 2 s, i.e. 3 % in 0.3 s; the jumps 20-100 %)
-_JUMP = 0.1
-
-
 def band_cost(ref, t, x_pst, band: float = BAND, settle: float = BAND_SETTLE):
-    """``max(|x_ref(t) - x_pst|/X100 - band, 0)^2`` where the reference ``ref`` has moved by less
-    than 10 % of X100 over ``[t - settle, t]`` (no recent jump) and ``t >= settle`` (an episode
-    starts from rest anywhere), else 0 [-]."""
-    from epcjax.control.base import X100
-
-    r_now = ref.value(t)
-    settled = jnp.abs(r_now - ref.value(jnp.maximum(t - settle, 0.0))) < _JUMP * X100
-    settled = settled & (t >= settle)
-    e = jnp.abs(r_now - x_pst) / X100
-    return jnp.where(settled, jnp.maximum(e - band, 0.0) ** 2, 0.0)
+    """The BPTT band cost: `envs.rewards.band_excess` squared [-]."""
+    return band_excess(ref, t, x_pst, band, settle) ** 2
 
 
 def train_apg(model: str = "m2", out_dir=None, iterations: int = 200, batch: int = 32, horizon: int = 50,

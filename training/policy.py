@@ -10,6 +10,7 @@ metadata: algorithm, env id and keywords, training record).
 from __future__ import annotations
 
 import json
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -46,7 +47,17 @@ class MLPPolicy(eqx.Module):
     high: tuple = eqx.field(static=True, default=(1.0,))
 
     def raw(self, obs) -> Array:
-        h = (jnp.asarray(obs, float) - self.obs_mean) / self.obs_std
+        """The last layer's output before the squashing; ``obs`` (..., o) must be finite (a NaN or
+        inf entry raises, also under ``jit``/``vmap``: `equinox.error_if`), and o must be the
+        policy's observation size (ValueError)."""
+        obs = jnp.asarray(obs, float)
+        if obs.shape[-1:] != self.obs_mean.shape:
+            raise ValueError(f"MLPPolicy expects observations of size {self.obs_mean.shape[0]} (last axis), "
+                             f"got shape {obs.shape}")  # fmt: skip
+        obs = eqx.error_if(obs, ~jnp.all(jnp.isfinite(obs)),
+                           f"MLPPolicy: an observation entry is NaN or inf (of {self.obs_mean.shape[0]} entries; "
+                           "the env's observations are always finite)")  # fmt: skip
+        h = (obs - self.obs_mean) / self.obs_std
         act = ACTIVATIONS[self.activation]
         n = len(self.weights)
         for i, (W, b) in enumerate(zip(self.weights, self.biases)):
@@ -139,17 +150,29 @@ def save(policy: MLPPolicy, path, meta: dict[str, Any]) -> Path:
 
 
 def load(path) -> tuple[MLPPolicy, dict]:
-    """``(policy, meta)`` from a checkpoint directory (or its ``policy.json``/``policy.npz``)."""
+    """``(policy, meta)`` from a checkpoint directory (or its ``policy.json``/``policy.npz``).
+
+    FileNotFoundError if there is none; ValueError naming the file if it is damaged (unreadable
+    JSON or arrays, missing layers, shapes that do not chain)."""
     d = Path(path)
     if d.is_file():
         d = d.parent
     if not (d / "policy.json").exists():
         raise FileNotFoundError(f"no checkpoint at {d} (expected policy.json and policy.npz)")
-    meta = json.loads((d / "policy.json").read_text())
-    z = np.load(d / "policy.npz")
-    n = meta["policy"]["n_layers"]
-    pol = MLPPolicy([jnp.asarray(z[f"W{i}"]) for i in range(n)], [jnp.asarray(z[f"b{i}"]) for i in range(n)],
-                    jnp.asarray(z["obs_mean"]), jnp.asarray(z["obs_std"]), meta["policy"]["activation"],
-                    meta["policy"]["squash"], tuple(meta["policy"]["low"]), tuple(meta["policy"]["high"]))  # fmt: skip
+    try:
+        meta = json.loads((d / "policy.json").read_text())
+        spec = meta["policy"]
+        n = int(spec["n_layers"])
+        with np.load(d / "policy.npz") as z:
+            Ws = [jnp.asarray(z[f"W{i}"]) for i in range(n)]
+            bs = [jnp.asarray(z[f"b{i}"]) for i in range(n)]
+            mean, std = jnp.asarray(z["obs_mean"]), jnp.asarray(z["obs_std"])
+        pol = MLPPolicy(Ws, bs, mean, std, spec["activation"], spec["squash"], tuple(spec["low"]), tuple(spec["high"]))
+    except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile) as err:  # json, npz, zip
+        raise ValueError(f"damaged checkpoint at {str(d)!r}: {type(err).__name__}: {err}") from None
+    sizes = [mean.shape[0]] + [W.shape[1] for W in Ws]
+    if any(W.shape[0] != sizes[i] or b.shape != (sizes[i + 1],) for i, (W, b) in enumerate(zip(Ws, bs))) or \
+            std.shape != mean.shape:
+        raise ValueError(f"damaged checkpoint at {str(d)!r}: layer shapes do not chain "
+                         f"({[tuple(W.shape) for W in Ws]}, observation size {mean.shape})")  # fmt: skip
     return pol, meta
-

@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -78,45 +79,18 @@ def train_ppo(env_id: str = "epcjax/ClutchM1-v0", out_dir=None, total_timesteps:
         check_int("chunk_steps", chunk_steps, 1)
     check_int("eval_episodes", eval_episodes, 0)
 
-    from rejax import PPO
-    from rejax.evaluate import evaluate
     from tqdm.auto import tqdm
 
-    from envs.gymnax_adapter import make_gymnax
-
     from .policy import from_rejax_ppo, save
-    from .timelimit_ppo import TimeLimitPPO
 
     model = env_id.lower().split("clutch")[-1][:2] if "clutch" in env_id.lower() else env_id.lower()
     env_kwargs = train_config(model) if env_kwargs is None else dict(env_kwargs)
-    it_steps = cfg["num_envs"] * cfg["num_steps"]
-    # a whole number of PPO iterations per chunk (rounded down, at least one iteration)
-    chunk_steps = max(it_steps, (8 * it_steps if chunk_steps is None else chunk_steps) // it_steps * it_steps)
+    run = build_ppo(env_id, env_kwargs, cfg, chunk_steps=chunk_steps, seed=seed, eval_episodes=eval_episodes,
+                    hidden=hidden, activation=activation, fast_compile=fast_compile,
+                    bootstrap_truncated=bootstrap_truncated)  # fmt: skip
+    algo, train, chunk_steps = run.algo, run.train, run.chunk_steps
     n_chunks = int(np.ceil(total_timesteps / chunk_steps))  # >= 1: total_timesteps >= 1
-    env, params = make_gymnax(env_id, **env_kwargs)
-    max_steps = int(np.asarray(params.max_steps))
-    eval_params = params.replace(length_jitter=0)
-
-    algo_cls = TimeLimitPPO if bootstrap_truncated else PPO
-    algo = algo_cls.create(env=env, env_params=params, total_timesteps=chunk_steps, eval_freq=chunk_steps,
-                           skip_initial_evaluation=True, agent_kwargs={"hidden_layer_sizes": tuple(hidden),
-                                                                       "activation": activation}, **cfg)  # fmt: skip
-    eval_key = jax.random.PRNGKey(10_000 + seed)
-
-    def eval_cb(a, ts, rng):
-        if eval_episodes == 0:  # no evaluation (a smaller program: quicker to compile)
-            return jnp.full((1,), jnp.nan)
-        lengths, returns = evaluate(_deterministic_act(a, ts), eval_key, a.env, eval_params, eval_episodes, max_steps)
-        return returns
-
-    algo = algo.replace(eval_callback=eval_cb)
-    from envs.jit import jit
-
-    train = jit(lambda ts: algo.train(train_state=ts), fast_compile=fast_compile)
-    # strong (not weak) dtypes, float64 running statistics: train() returns the same types, so
-    # the chunks share one compilation
-    # jitted: the eager init (the vmapped env reset op by op) takes longer than compiling it
-    ts = _float64_rms(_strong(jit(algo.init_state, fast_compile=True)(jax.random.PRNGKey(seed))))
+    ts = run.init(seed)
     out = Path(out_dir) if out_dir is not None else None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
@@ -157,6 +131,62 @@ def train_ppo(env_id: str = "epcjax/ClutchM1-v0", out_dir=None, total_timesteps:
         (out / "train.json").write_text(json.dumps({k: v for k, v in result.items() if k != "policy"}, indent=2,
                                                    default=str))  # fmt: skip
     return result
+
+
+class PPORun(NamedTuple):
+    """One PPO setup (`build_ppo`): the rejax algorithm, its jitted chunk ``train(ts) -> (ts,
+    eval returns)`` of ``chunk_steps`` env steps, and ``init(seed) -> ts`` (strong dtypes,
+    float64 running statistics, so that every chunk reuses one compilation)."""
+
+    algo: Any
+    train: Callable
+    init: Callable
+    chunk_steps: int
+
+
+def build_ppo(env_id: str, env_kwargs: dict, cfg: dict, *, chunk_steps: int | None = None, seed: int = 0,
+              eval_episodes: int = 8, hidden=(64, 64), activation: str = "tanh", fast_compile: bool = False,
+              bootstrap_truncated: bool = True) -> PPORun:  # fmt: skip
+    """The PPO of `train_ppo` on ``env_id`` with ``env_kwargs`` and the rejax settings ``cfg``
+    (`PPO_DEFAULTS` keys), without running it. ``chunk_steps`` is rounded down to a whole number
+    (at least one) of iterations of ``num_envs * num_steps`` (default 8 iterations). The chunk
+    evaluates the deterministic policy on ``eval_episodes`` episodes of the training family
+    (PRNG key 10000 + ``seed``, no length jitter; 0: none, NaN)."""
+    from rejax import PPO
+    from rejax.evaluate import evaluate
+
+    from envs.gymnax_adapter import make_gymnax
+    from envs.jit import jit
+
+    from .timelimit_ppo import TimeLimitPPO
+
+    it_steps = cfg["num_envs"] * cfg["num_steps"]
+    # a whole number of PPO iterations per chunk (rounded down, at least one iteration)
+    chunk_steps = max(it_steps, (8 * it_steps if chunk_steps is None else chunk_steps) // it_steps * it_steps)
+    env, params = make_gymnax(env_id, **env_kwargs)
+    max_steps = int(np.asarray(params.max_steps))
+    eval_params = params.replace(length_jitter=0)
+    algo_cls = TimeLimitPPO if bootstrap_truncated else PPO
+    algo = algo_cls.create(env=env, env_params=params, total_timesteps=chunk_steps, eval_freq=chunk_steps,
+                           skip_initial_evaluation=True, agent_kwargs={"hidden_layer_sizes": tuple(hidden),
+                                                                       "activation": activation}, **cfg)  # fmt: skip
+    eval_key = jax.random.PRNGKey(10_000 + seed)
+
+    def eval_cb(a, ts, rng):
+        if eval_episodes == 0:  # no evaluation (a smaller program: quicker to compile)
+            return jnp.full((1,), jnp.nan)
+        lengths, returns = evaluate(_deterministic_act(a, ts), eval_key, a.env, eval_params, eval_episodes, max_steps)
+        return returns
+
+    algo = algo.replace(eval_callback=eval_cb)
+    train = jit(lambda ts: algo.train(train_state=ts), fast_compile=fast_compile)
+    # jitted: the eager init (the vmapped env reset op by op) takes longer than compiling it
+    init_jit = jit(algo.init_state, fast_compile=True)
+
+    def init(seed_: int):
+        return _float64_rms(_strong(init_jit(jax.random.PRNGKey(seed_))))
+
+    return PPORun(algo, train, init, chunk_steps)
 
 
 def _strong(tree):

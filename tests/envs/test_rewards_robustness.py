@@ -31,7 +31,7 @@ def m1(m1_env, short_ref):
 
 
 def _terms(info):
-    return float(info["reward_track"] + info["reward_act"] + info["reward_air"] + info["reward_ic1"])
+    return float(info["reward_track"] + info["reward_act"] + info["reward_air"] + info["reward_ic1"] + info["reward_band"])
 
 
 def test_reward_is_the_sum_of_its_terms_and_each_term_responds(m1):
@@ -54,6 +54,24 @@ def test_reward_is_the_sum_of_its_terms_and_each_term_responds(m1):
     _, _, _, i2 = step(s0, [1, 1, 0, 0], p.replace(w_act=2 * float(p.w_act), w_air=0.0))
     assert i2["reward_act"] == pytest.approx(2 * i_both["reward_act"])
     assert i2["reward_air"] == 0.0
+
+
+def test_the_band_term_costs_the_excess_beyond_4_percent_once_the_reference_settled(m1):
+    """w_band x max(|e| - 4 %, 0) with the piston 1 mm (10 % of X100) off a constant reference
+    at t = 0.5 s; nothing inside the first 0.3 s of an episode (no settled reference yet) or
+    with w_band = 0 (the default)."""
+    env, s0, step = m1
+    p = env.params.replace(w_band=2.0)
+    ix = env.core.plant_model(s0.plant).state_names.index("x_pst")
+    off = eqx.tree_at(lambda s: (s.k, s.y), s0, (jnp.asarray(100, jnp.int32), s0.y.at[ix].add(1e-3)))
+    _, _, r, i = step(off, [0, 0, 0, 0], p)
+    e = float(i["tracking_error"])
+    assert abs(e) > 0.08
+    assert float(i["reward_band"]) == pytest.approx(-2.0 * (abs(e) - 0.04), rel=1e-12)
+    assert r == pytest.approx(_terms(i), abs=1e-12)
+    early = eqx.tree_at(lambda s: s.k, off, jnp.asarray(10, jnp.int32))
+    assert float(step(early, [0, 0, 0, 0], p)[3]["reward_band"]) == 0.0
+    assert float(step(off, [0, 0, 0, 0])[3]["reward_band"]) == 0.0
 
 
 def test_holding_a_valve_open_is_not_a_new_actuation(m1):

@@ -22,7 +22,17 @@ def register(sub) -> None:
                         "modulator with this pulse fraction in (0, 1] (EnvParams.pulse_fraction; repeatable)")
     p.add_argument("--plants", type=int_at_least(1), default=4, help="held-out randomised plants (default 4)")
     p.add_argument("--randomize", type=unit_fraction, default=0.5, help="randomisation strength (default 0.5)")
-    p.add_argument("--noise", type=nonnegative_float, default=0.1, help="sensor noise factor on Table 2.7 (default 0.1)")
+    p.add_argument("--noise", type=nonnegative_float, nargs="+", default=[0.1],
+                   help="sensor noise factor(s) on Table 2.7; several: one randomised setting each, on the same plants "
+                        "(default 0.1)")
+    p.add_argument("--recipe-run", default=None, metavar="DIR",
+                   help="add the validation-selected policy of every seed of an `epcjax train --recipe` run "
+                        "(DIR/seed-S/best) as rows 'seed S'")
+    p.add_argument("--integrator", choices=("adaptive", "split"), default="adaptive",
+                   help="M0's plant step: the monolithic adaptive Rodas5P (default; the stored results before the "
+                        "recipe) or the split scheme (M0's registered default, faster in a batch)")
+    p.add_argument("--plot", action="append", default=[], metavar="NAME",
+                   help="policies of the Section 5.6 figures section56-<test>.png (repeatable; default all)")
     p.add_argument("--quick", action="store_true", help="first 3 s of each test only")
     p.add_argument("--no-smc", action="store_true", help="leave out SMC3")
     p.add_argument("--out", default="epcjax-out/policies", help="output directory (default epcjax-out/policies)")
@@ -42,6 +52,13 @@ def parse_checkpoints(args) -> dict:
             raise UsageError(f"--extra takes NAME=DIR, got {e!r}")
         k, v = e.split("=", 1)
         ck[k] = v
+    if getattr(args, "recipe_run", None) is not None:
+        run = Path(args.recipe_run)
+        seeds = sorted(run.glob("seed-*/best/policy.json"), key=lambda q: int(q.parent.parent.name.split("-")[1]))
+        if not seeds:
+            raise UsageError(f"argument --recipe-run: no seed-S/best checkpoint under {str(run)!r}")
+        for q in seeds:
+            ck[q.parent.parent.name.replace("-", " ")] = str(q.parent)
     for name, path in ck.items():
         if path is not None and not (Path(path) / "policy.json").is_file():
             option = {"PPO": "--ppo", "APG": "--apg"}.get(name, "--extra")
@@ -74,18 +91,29 @@ def parse_pulses(args, names) -> list[tuple[str, float]]:
 
 def run(args: argparse.Namespace) -> int:
     """Check checkpoints, pulses and the output folder, then evaluate into a staged folder."""
-    from epcjax.cli import check_output_dir, staged_output
+    from epcjax.cli import UsageError, check_output_dir, staged_output
+
+    from training.benchmark import pulse_name
 
     ck = parse_checkpoints(args)
     names = {k for k, v in ck.items() if v is not None} | (set() if args.no_smc else {"SMC3"})
     pulses = parse_pulses(args, names)
+    unknown = [n for n in args.plot if n not in names and n not in {pulse_name(k, f) for k, f in pulses}]
+    if unknown:
+        raise UsageError(f"argument --plot: {unknown[0]!r} is not among the policies {sorted(names)}")
     out = check_output_dir(args.out)
-    from training.benchmark import run_benchmark, table_markdown
+    from epcjax.cli import user_input
+    from training.benchmark import load_policies, m0_env, run_benchmark, table_markdown
+
+    with user_input():  # damaged checkpoints, or ones of another env or action coding, before anything runs
+        core, params = m0_env(integrator=args.integrator)
+        load_policies(ck, core, params)
 
     with staged_output(out) as stage:
         res = run_benchmark(ck, out_dir=stage, pulses=pulses, n_plants=args.plants, randomize=args.randomize,
-                            noise=args.noise, t_max=3.0 if args.quick else None, include_smc=not args.no_smc,
-                            progress=not args.no_progress)  # fmt: skip
+                            noise=tuple(args.noise), t_max=3.0 if args.quick else None, include_smc=not args.no_smc,
+                            progress=not args.no_progress, integrator=args.integrator, plot_policies=tuple(args.plot))  # fmt: skip
     print(table_markdown(res))
-    print(f"wrote {args.out}/policies.json, {args.out}/policies.md, {args.out}/policies-*.png")
+    print(f"wrote {args.out}/policies.json, {args.out}/policies.md, {args.out}/policies-*.png, "
+          f"{args.out}/section56-*.png")
     return 0

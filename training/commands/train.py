@@ -28,6 +28,12 @@ def register(sub) -> None:
         description="Writes OUT/log.csv, OUT/checkpoint/ (last policy), OUT/best/ (best evaluation), "
         "OUT/train.json and OUT/learning_curve.png. Needs the 'rl' extra for --algo ppo.",
     )
+    p.add_argument("--recipe", default=None, metavar="NAME|FILE",
+                   help="run a staged training recipe (training/recipes/NAME.toml, e.g. m0-pwm, or a .toml path) "
+                        "for its seeds, resuming what OUT already holds; every setting comes from the recipe "
+                        "(only --seeds, --out, --no-progress apply)")
+    p.add_argument("--seeds", default=None, metavar="S,S,...",
+                   help="--recipe: the seeds to train (default: the recipe's)")
     p.add_argument("--env", type=env_id, default="epcjax/ClutchM1-v0",
                    help="env id: epcjax/ClutchM1-v0 (default), epcjax/ClutchM2-v0, epcjax/ClutchM0-v0 (slow)")  # fmt: skip
     p.add_argument("--algo", choices=("ppo", "apg"), default="ppo", help="ppo (rejax) or apg (BPTT, M2/M1)")
@@ -66,12 +72,59 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
     p.add_argument("--out", default="epcjax-out/train", help="output directory (default epcjax-out/train)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, _defaults={a.dest: a.default for a in p._actions})
+
+
+def _run_recipe(args: argparse.Namespace) -> int:
+    """``--recipe``: check that no other training option was given, load the recipe and the
+    output folder (a run of another recipe is refused), then train or resume every seed."""
+    import json
+
+    from epcjax.cli import UsageError, check_output_dir, user_input
+
+    from . import require_rl
+
+    own = {"recipe", "seeds", "out", "no_progress", "debug", "no_compile_cache", "func", "_prog", "_defaults"}
+    given = sorted(k for k, v in vars(args).items() if k not in own and args._defaults.get(k, v) != v)
+    if given:
+        raise UsageError(f"--recipe takes every setting from the recipe; drop {', '.join('--' + g.replace('_', '-') for g in given)}")
+    require_rl("--recipe")
+    from training.recipe import load_recipe
+    from training.recipe_run import CheckpointError, check_out, run_recipe
+
+    with user_input("--recipe"):
+        recipe = load_recipe(args.recipe)
+    seeds = None
+    if args.seeds is not None:
+        try:
+            seeds = [int(x) for x in args.seeds.split(",") if x.strip()]
+        except ValueError:
+            seeds = []
+        if not seeds or any(x < 0 for x in seeds):
+            raise UsageError(f"argument --seeds: expected comma-separated integers >= 0, got {args.seeds!r}")
+    out = check_output_dir(args.out)
+    try:
+        check_out(out, recipe)
+        summary = run_recipe(recipe, out, seeds=seeds, progress=not args.no_progress)
+    except CheckpointError as err:
+        raise UsageError(str(err)) from err
+    best = {s: (v["best"] or {}).get("score") for s, v in summary.items()}
+    print(json.dumps({"recipe": recipe.name, "best_validation_score": best}, indent=1))
+    print(f"wrote {out}/recipe.json, {out}/summary.json and per seed {out}/seed-S/ (best/, checkpoint/, log.csv, "
+          "learning_curve.png, state.eqx)")
+    return 0
 
 
 def run(args: argparse.Namespace) -> int:
     """Check the arguments and the output folder, then train (the run writes OUT as it goes)."""
     import json
+
+    if args.recipe is not None:
+        return _run_recipe(args)
+    if args.seeds is not None:
+        from epcjax.cli import UsageError
+
+        raise UsageError("--seeds applies to --recipe; use --seed for a single run")
 
     from epcjax.cli import UsageError, check_output_dir, user_input
 
