@@ -279,6 +279,7 @@ def summary(runs: list[dict]) -> str:
     if envp:
         L += ["## The M0 env against a CVODES env loop (`env_peers.json`)", "", (RESULTS / "env_peers.md").read_text().strip(), ""]
     L += _env_and_compile_targets(envp, ct, tp)
+    L += _policy_targets(RESULTS / "rl" / "benchmark-recipe" / "policies.json")
     if sv:
         L += ["## bench/solve.py (default configuration)", "", (RESULTS / "solve.md").read_text().strip(), ""]
     L += ["## Targets", "", "| target | measured | status |", "|---|---|---|"]
@@ -314,6 +315,30 @@ def summary(runs: list[dict]) -> str:
     L += ["", "Runs: " + ", ".join(f"{r['name']} ({'skipped' if 'skipped' in r else 'exit ' + str(r.get('returncode'))}"
                                     + (f", {r['wall_s']:.0f} s" if 'wall_s' in r else '') + ")" for r in runs), ""]  # fmt: skip
     return "\n".join(L)
+
+
+def _policy_targets(path) -> list[str]:
+    """The learned-policy target (`training.benchmark.TARGET`) per seed of the recipe run, from the
+    stored benchmark (`epcjax benchmark-policies --recipe-run ...`): the paired tables and one row
+    per seed and setting, met / not met."""
+    import json
+
+    if not path.exists():
+        return []
+    from training.benchmark import paired_markdown
+
+    res = json.loads(path.read_text())
+    pair = res.get("paired") or {}
+    L = ["## Targets: learned valve policies against SMC3 (`rl/benchmark-recipe/policies.json`)", "",
+         "Target: a policy trained from scratch meets all 18 entries on >= 14 of 16 held-out plants, chi >= 1.3 and "
+         "above SMC3's by >= 3 standard errors (paired), <= 70 % of SMC3's actuations, <= 110 % of its air; on >= 4 "
+         "of 5 seeds.", "", paired_markdown(pair).strip(), ""]  # fmt: skip
+    for sname, rows in pair.items():
+        seeds = {n: r for n, r in rows.items() if n.startswith("seed")}
+        met = sum(r["target"]["all"] for r in seeds.values())
+        L.append(f"- {sname}: the target met by {met} of {len(seeds)} seeds "
+                 f"({'**met**' if met >= 4 and len(seeds) >= 5 else '**NOT met**'}).")
+    return L + [""]
 
 
 def _env_and_compile_targets(ep, ct, tp) -> list[str]:

@@ -30,22 +30,35 @@ from .evaluate import ObsPolicy, evaluate_tests, summarize
 HELD_OUT_SEED = 90_000
 
 
-def m0_env(n_sub: int = 5, integrator: str = "adaptive"):
+OBS_KEYS = ("n_preview", "preview_stride", "currents")  # the env keywords that shape the observation
+
+
+def obs_kwargs(meta: dict) -> dict:
+    """The observation keywords (`OBS_KEYS`) a checkpoint was trained with (``meta["env_kwargs"]``),
+    so that it is evaluated on the observation it knows; {} for the defaults."""
+    kw = meta.get("env_kwargs") or {}
+    return {k: kw[k] for k in OBS_KEYS if k in kw}
+
+
+def m0_env(n_sub: int = 5, integrator: str = "adaptive", **obs):
     """``(core, params)`` of the benchmark's M0 env: the ``"flow"`` action, ``n_sub`` output
     points per 5 ms interval and the plant step ``integrator``: by default the monolithic
     adaptive Rodas5P solve (the recorded results in bench/results/rl before the recipe were made
     with it), or ``"split"``, M0's registered default and 2-3x faster in a batch (the recipe's
     training, validation and benchmark); the two agree within the solver tolerance
-    (docs/performance.md, "The split scheme in the env")."""
+    (docs/performance.md, "The split scheme in the env"). ``obs``: `OBS_KEYS` (the defaults
+    otherwise)."""
     from envs.gym_env import build
 
-    return build("m0", action="flow", n_sub=n_sub, integrator=integrator)
+    return build("m0", action="flow", n_sub=n_sub, integrator=integrator, **obs)
 
 
 def load_policies(checkpoints: dict, core=None, params=None) -> dict:
     """``{name: (policy, meta)}`` from ``{name: checkpoint dir}`` (missing ones are skipped):
     an `ObsPolicy`, or for a residual checkpoint (``meta["residual"]``) the
-    `training.residual.ResidualPolicy` on ``core`` (its SMC part needs the env)."""
+    `training.residual.ResidualPolicy` on ``core`` (its SMC part needs the env). With ``core``,
+    each checkpoint is checked (`check_checkpoint`) against ``core`` rebuilt with the
+    checkpoint's observation keywords (`obs_kwargs`)."""
     from .policy import load
     from .residual import wrap
 
@@ -55,7 +68,7 @@ def load_policies(checkpoints: dict, core=None, params=None) -> dict:
             continue
         pol, meta = load(path)
         if core is not None:
-            check_checkpoint(name, path, pol, meta, core)
+            check_checkpoint(name, path, pol, meta, core_for(core, meta))
         if meta.get("residual"):
             if core is None:
                 raise ValueError(f"checkpoint {name!r} is a residual policy: load_policies needs the env core and params")
@@ -63,6 +76,14 @@ def load_policies(checkpoints: dict, core=None, params=None) -> dict:
         else:
             out[name] = (ObsPolicy(pol), meta)
     return out
+
+
+def core_for(core, meta: dict):
+    """``core`` with the observation fields of checkpoint ``meta`` (`obs_kwargs`)."""
+    import dataclasses
+
+    kw = obs_kwargs(meta)
+    return dataclasses.replace(core, **kw) if kw else core
 
 
 def check_checkpoint(name: str, path, policy, meta: dict, core) -> None:
@@ -137,7 +158,8 @@ def run_benchmark(checkpoints: dict, out_dir=None, n_plants: int = 4, randomize:
                 # p_ch, p_sup (flow limits, decomposition, modulator) are exact too
                 p = p.replace(noise=0.0)
             t0 = time.perf_counter()
-            ev = evaluate_tests(core, p, pol, keys, t_max=t_max, progress=progress, desc=f"{name} {sname}")
+            ev = evaluate_tests(core_for(core, meta), p, pol, keys, t_max=t_max, progress=progress,
+                                desc=f"{name} {sname}")  # fmt: skip
             wall = time.perf_counter() - t0
             results["policies"][name][sname] = {"summary": summarize(ev["members"]), "members": [_clean(m) for m in ev["members"]],
                                                 "wall_s": wall}  # fmt: skip
@@ -320,12 +342,18 @@ def plots_56(logs: dict, out: Path, names: tuple[str, ...]) -> list[Path]:
         ax[0, 0].legend(fontsize=7)
         ax[2, 0].legend(fontsize=7, ncol=4)
         fig.suptitle(f"{test} test on the nominal M0 (Section 5.6)")
-        fig.tight_layout()
-        p = out / f"section56-{test}.png"
-        fig.savefig(p, dpi=90)
-        plt.close(fig)
-        written.append(p)
+        written.append(_save(fig, out / f"section56-{test}.png"))
     return written
+
+
+def _save(fig, path: Path) -> Path:
+    """Lay out, write (90 dpi) and close a figure; returns ``path``."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
 
 
 def plots(logs: dict, out: Path) -> list[Path]:
@@ -364,11 +392,7 @@ def plots(logs: dict, out: Path) -> list[Path]:
         ax[2].set_xlabel("t [s]")
         ax[0].legend(fontsize=8)
         fig.suptitle(f"{test} test on M0 (nominal)")
-        fig.tight_layout()
-        p = out / f"policies-{test}.png"
-        fig.savefig(p, dpi=90)
-        plt.close(fig)
-        written.append(p)
+        written.append(_save(fig, out / f"policies-{test}.png"))
     return written
 
 

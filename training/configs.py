@@ -3,7 +3,7 @@ path (`training.apg`) and the reports (`training.returns`, `training.throughput`
 
 The keywords are those of `envs.gym_env.build` / `gymnasium.make`. Why these plants and solvers
 (smooth in the action, fixed steps, their accuracy against the adaptive solve): docs/rl.md,
-"Solvers inside a step".
+"The plant step".
 """
 
 from __future__ import annotations

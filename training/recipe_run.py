@@ -48,13 +48,14 @@ class CheckpointError(ValueError):
 
 def validation_env(recipe: Recipe):
     """``(core, params, keys)`` of the validation: the benchmark's M0 env
-    (`training.benchmark.m0_env`, split scheme) with the recipe's validation randomisation and
-    noise, and the plants' PRNG keys ``split(PRNGKey(VALIDATION_SEED), plants)``."""
+    (`training.benchmark.m0_env`, split scheme, the recipe's observation keywords) with the
+    recipe's validation randomisation and noise, and the plants' PRNG keys
+    ``split(PRNGKey(VALIDATION_SEED), plants)``."""
     import jax
 
-    from .benchmark import m0_env
+    from .benchmark import OBS_KEYS, m0_env
 
-    core, params = m0_env(integrator="split")
+    core, params = m0_env(integrator="split", **{k: recipe.env[k] for k in OBS_KEYS if k in recipe.env})
     v = recipe.validation
     params = params.replace(randomize=float(v["randomize"]), noise=float(v["noise"]))
     return core, params, jax.random.split(jax.random.PRNGKey(VALIDATION_SEED), int(v["plants"]))

@@ -9,7 +9,7 @@ full-state feedback, as the SMC3 baseline itself); the correction is an
 `training.policy.MLPPolicy` with a tanh output, scaled by ``scale``, that reads the observation
 and acts in one of the `ResidualPolicy` modes. It is trained by BPTT (`training.apg.train_apg`
 with ``residual="SMC3"``) on the smooth M2 or M1 plant and evaluated on M0 like the others
-(results: docs/rl.md, "Residual policies").
+(results: docs/rl.md, "SMC3 with a learned correction").
 
 A checkpoint stores the MLP (`training.policy.save`) with ``meta["residual"]`` (the SMC tuning),
 ``residual_scale``, ``residual_mode``, ``residual_causal`` and ``residual_preview_keep``;
@@ -41,7 +41,7 @@ class ResidualPolicy(eqx.Module):
       gate ``1 + mlp(obs)[1]`` in [0, 2] (the env clips the product to [-1, 1]): the correction
       can switch the SMC off (no valve actuation, R7) where holding the valves closed tracks
       well enough (on M0 most of SMC3's actuations chatter between fill and exhaust while the
-      reference is constant: docs/rl.md, "Where SMC3's actuations are").
+      reference is constant: bench/results/rl/actuations.md).
 
     Attributes:
         base: the baseline `training.baselines.SMCPolicy`.

@@ -79,6 +79,24 @@ def test_the_benchmark_refuses_a_checkpoint_of_another_env_or_action_before_runn
     assert not any((tmp_path / o).exists() for o in ("o1", "o2", "o3"))  # nothing written
 
 
+def test_a_checkpoint_is_checked_against_the_observation_it_was_trained_with(tmp_path):
+    """A policy trained without the reference preview (n_preview = 1) has 4 observation entries
+    fewer than the default env: the benchmark rebuilds the env with its keywords and accepts it,
+    and refuses the same weights under the default keywords."""
+    from training.benchmark import core_for, load_policies, m0_env
+    from training.policy import load, save
+
+    core, params = m0_env(integrator="split")
+    pol, meta = load(STORED)
+    n = int(pol.obs_mean.shape[0])
+    short = save(_policy(obs_dim=n - 4), tmp_path / "short", {**meta, "env_kwargs": {**meta["env_kwargs"], "n_preview": 1}})
+    assert core_for(core, load(short)[1]).obs_dim == n - 4 == core.obs_dim - 4
+    assert set(load_policies({"short": short}, core, params)) == {"short"}
+    plain = save(_policy(obs_dim=n - 4), tmp_path / "plain", meta)
+    with pytest.raises(ValueError, match=rf"observations of size {n - 4}, the env gives {n}"):
+        load_policies({"plain": plain}, core, params)
+
+
 def _member(chi, act, air, fail=()):
     from epcjax.control import indices as I
 

@@ -49,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
 
     from epcjax.cli import UsageError, check_output_dir, staged_output, user_input
     from envs.gym_env import build
-    from training.benchmark import json_default, plots, table_markdown
+    from training.benchmark import json_default, obs_kwargs, plots, table_markdown
     from training.evaluate import ObsPolicy, evaluate_tests, summarize
 
     pol, meta = load_checkpoint(args.checkpoint)
@@ -58,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--pulse-fraction is for the flow action of M0/M1 (M2 has no valve pulses), got {args.pulse_fraction}")
     with user_input():
         core, params = build(args.model, action=action, n_sub=5, randomize=args.randomize, noise=args.noise,
-                             pulse_fraction=args.pulse_fraction)  # fmt: skip
+                             pulse_fraction=args.pulse_fraction, **obs_kwargs(meta))  # the policy's observation
     if pol.weights[0].shape[0] != core.obs_dim:
         raise UsageError(f"the policy expects {pol.weights[0].shape[0]} observations, the {args.model} env gives {core.obs_dim}")
     out = check_output_dir(args.out if args.out else Path(args.checkpoint) / "eval")
