@@ -236,3 +236,22 @@ def test_the_shipped_recipe_trains_on_the_stored_identification_of_m1():
     ref = replace(default_params("m1"), **st.env["plant"])
     assert float(plant.chamber.V_d) == float(ref.chamber.V_d) == st.env["plant"]["V_d"]
     assert recipe.env["pwm"] is True and recipe.env["action"] == "flow"
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--recipe", "nope"], "argument --recipe: unknown recipe 'nope'; known recipes: "),
+        (["--recipe", "m0-pwm", "--steps", "5"], "--recipe takes every setting from the recipe; drop --steps"),
+        (["--recipe", "m0-pwm", "--seeds", "a"], "argument --seeds: expected comma-separated integers >= 0, got 'a'"),
+        (["--seeds", "1"], "--seeds applies to --recipe; use --seed for a single run"),
+    ],
+)
+def test_the_train_command_refuses_bad_recipe_arguments_in_one_line(tmp_path, capsys, argv, message):
+    from epcjax.cli import main
+
+    with pytest.raises(SystemExit):
+        main(["train", *argv, "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("epcjax train: error: ") and message in err[0], err
+    assert not (tmp_path / "out").exists()
