@@ -68,6 +68,18 @@ elif what == "jacfwd":
 elif what == "grad":
     f = jax.jit(jax.grad(lambda lam: jnp.mean(traj(lam, epcjax.SolverConfig())[:, 15] ** 2)))
     fn = lambda: f(lam0).block_until_ready()
+elif what == "gradient_w":
+    pr = sens.make_problem(model, "clutching", LAM, n_save=1401)
+    objective = lambda tr: jnp.mean(tr.y[:, 15] ** 2)
+    cfg = epcjax.SolverConfig(solver=epcjax.ROS34PW2())
+    fn = lambda: sens.gradient(pr, objective, config=cfg)[1].block_until_ready()
+elif what == "grad_w":
+    cfg = epcjax.SolverConfig(solver=epcjax.ROS34PW2())
+    f = jax.jit(jax.grad(lambda lam: jnp.mean(traj(lam, cfg)[:, 15] ** 2)))
+    fn = lambda: f(lam0).block_until_ready()
+elif what == "jacfwd_w":
+    f = jax.jit(jax.jacfwd(lambda lam: traj(lam, epcjax.SolverConfig(solver=epcjax.ROS34PW2(), adjoint="forward"))))
+    fn = lambda: f(lam0).block_until_ready()
 elif what == "grad_rolled":
     cfg = epcjax.SolverConfig(solver=epcjax.Rodas5P(rolled_stages=True))
     f = jax.jit(jax.grad(lambda lam: jnp.mean(traj(lam, cfg)[:, 15] ** 2)))
@@ -109,10 +121,13 @@ ENTRIES = [
     ("m0", "jacfwd", "jax.jit(jax.jacfwd(solve)) M0, 6 params"),
     ("m0", "grad", "jax.jit(jax.grad(loss of solve)) M0, 6 params"),
     ("m0", "grad_rolled", "jax.jit(jax.grad(loss of solve)) M0, 6 params, Rodas5P(rolled_stages=True)"),
+    ("m0", "gradient_w", "sens.gradient M0, reverse mode, 6 params, ROS34PW2"),
+    ("m0", "jacfwd_w", "jax.jit(jax.jacfwd(solve)) M0, 6 params, ROS34PW2"),
+    ("m0", "grad_w", "jax.jit(jax.grad(loss of solve)) M0, 6 params, ROS34PW2"),
     ("m0", "env", "gymnasium.make('epcjax/ClutchM0-v0').step"),
     ("m0", "vec256", "gymnasium.make_vec('epcjax/ClutchM0-v0', 256).step"),
 ]
-DERIVATIVES = ("sensitivity", "gradient", "jacfwd", "grad", "grad_rolled")
+DERIVATIVES = ("sensitivity", "gradient", "jacfwd", "grad", "grad_rolled", "gradient_w", "jacfwd_w", "grad_w")
 
 
 def run_entry(name: str, what: str, cache: Path, pythonpath: str | None = None) -> dict:

@@ -8,7 +8,7 @@ split_scheme.py, rosenbrock_paths.py, regression.py, sweep_cluster.py, env_peers
 bench/results/<name>.json and .md. Then SUMMARY.md: the machine, the key numbers (medians,
 ratios) and each target of the issue marked met or not met. The default is a reduced form
 sized for the shared 2-core machine (M0 work precision on 1e-4..1e-8 with five methods, M0
-throughput to batch 256, env-like rollouts of 20 control steps, six compile-time entry points);
+throughput to batch 256, env-like rollouts of 20 control steps, every compile-time entry point);
 ``--full`` runs everything at the benchmarks' own defaults. ``--quick`` shrinks the runs (fewer
 rounds, M0 throughput to batch 16, env batch 64) for a smoke test; ``--summary-only`` rebuilds
 the summary from existing JSON files.

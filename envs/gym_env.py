@@ -109,6 +109,25 @@ def compiled(core: ClutchCore, batched: bool):
     return _COMPILED[key]
 
 
+def keyed_step(core: ClutchCore):
+    """``(key', obs, state', reward, terminated, truncated, info) = f(key, state, action,
+    params)``: ``key`` splits into the next key and the step's key (as every lane of
+    `envs.vector.vector_step` does), then `ClutchCore.step`; jitted once per core. Why: the split
+    inside the program saves the single env a dispatch per step."""
+    key = (core, "keyed")
+    if key not in _COMPILED:
+        import jax
+
+        from .jit import jit
+
+        def f(k, state, action, params):
+            nxt, sub = jax.random.split(k)
+            return (nxt, *core.step(sub, state, action, params))
+
+        _COMPILED[key] = jit(f)
+    return _COMPILED[key]
+
+
 def to_numpy_info(info: dict) -> dict:
     out = {}
     for k, v in info.items():
@@ -134,7 +153,8 @@ class ClutchEnv(gym.Env):
         self.observation_space = observation_space(self.core)
         self.action_space = action_space(self.core)
         self.render_mode = render_mode
-        self._reset_fn, self._step_fn = compiled(self.core, batched=False)
+        self._reset_fn = compiled(self.core, batched=False)[0]
+        self._keyed_step = keyed_step(self.core)
         self._key = None
         self._state = None
         self._pending = None  # (obs, state) drawn by the core's auto-reset at the end of an episode
@@ -170,16 +190,18 @@ class ClutchEnv(gym.Env):
             a = np.asarray(int(a.reshape(())), dtype=np.int32)
         else:
             a = a.astype(np.float64).reshape(self.core.action_dim)
-        self._key, sub = jax.random.split(self._key)
-        obs, state, reward, terminated, truncated, info = self._step_fn(sub, self._state, a, self.params)
-        info = to_numpy_info(info)
+        self._key, obs, state, reward, terminated, truncated, info = self._keyed_step(self._key, self._state, a,
+                                                                                     self.params)  # fmt: skip
+        # one transfer of everything the caller reads (the state and key stay on the device)
+        obs, reward, terminated, truncated, info = jax.device_get((obs, reward, terminated, truncated, info))
+        info = {k: v.item() if v.ndim == 0 else v for k, v in info.items()}
         done = bool(info["done"])
         final_obs = info.pop("final_obs")
         if done:
             self._pending = (obs, state)
             obs_out = final_obs
         else:
-            obs_out = np.asarray(obs)
+            obs_out = obs
         self._state = state
         self._hist.append((info["t"], info["x_ref"], info["x_pst"], info["p_ch"], np.asarray(info["valves_on"]),
                            np.asarray(info["t_off"]), info.get("sigma", 0.0)))  # fmt: skip

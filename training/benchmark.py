@@ -269,14 +269,14 @@ def paired(results: dict, baseline: str = "SMC3") -> dict:
             se = float(np.std(d, ddof=1) / np.sqrt(d.size)) if d.size > 1 else float("nan")
             act = np.array([m["actuations"] / max(b["actuations"], 1) for m, b in zip(mem, base)])
             air = np.array([m["air_kg"] / b["air_kg"] for m, b in zip(mem, base)])
-            n_all = int(sum(all(_num(m.get(n)) <= I.SPEC[n] + 1e-12 for n in I.INDEX_NAMES) for m in mem))
+            met = [spec_met(m) for m in mem]
+            n_all = int(sum(all(x.values()) for x in met))
             chi0 = float(np.mean(np.where(np.isfinite(chi), chi, 0.0)))
             row = {"n": int(d.size), "chi_mean_nan0": chi0, "chi_defined": int(np.isfinite(chi).sum()),
                    "chi_diff_mean": float(np.mean(d)) if d.size else float("nan"), "chi_diff_se": se,
                    "actuations_ratio": float(np.mean(act)), "air_ratio": float(np.mean(air)),
                    "all_spec_plants": n_all, "members": len(mem),
-                   "entries_failed": {n: int(sum(not _num(m.get(n)) <= I.SPEC[n] + 1e-12 for m in mem))
-                                      for n in I.INDEX_NAMES}}  # fmt: skip
+                   "entries_failed": {n: int(sum(not x[n] for x in met)) for n in I.INDEX_NAMES}}
             gain_ok = d.size == len(mem) and np.isfinite(se) and row["chi_diff_mean"] >= TARGET["chi_gain_se"] * se
             row["target"] = {"all_spec": n_all >= TARGET["all_spec_fraction"] * len(mem) - 1e-9,
                              "chi": chi0 >= TARGET["chi"], "chi_gain": bool(gain_ok and row["chi_diff_mean"] > 0),
@@ -290,6 +290,14 @@ def paired(results: dict, baseline: str = "SMC3") -> dict:
 
 def _num(v) -> float:
     return float("nan") if v is None else float(v)
+
+
+def spec_met(member: dict) -> dict[str, bool]:
+    """`epcjax.control.indices.spec_pass` of one evaluation result, from its values (None, as
+    read back from JSON, fails like NaN)."""
+    from epcjax.control import indices as I
+
+    return I.spec_pass({n: _num(member.get(n)) for n in I.INDEX_NAMES})
 
 
 def paired_markdown(pair: dict, baseline: str = "SMC3") -> str:

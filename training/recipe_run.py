@@ -15,14 +15,16 @@
    `equinox.tree_serialise_leaves`, with the log, atomically: a killed run resumes from its last
    chunk and produces the same result.
 
-Per seed, ``OUT/seed-S/``: ``state.eqx`` + ``progress.json`` (resume), ``log.csv`` (one row
-per chunk: stage, env steps, evaluation return, validation score), ``learning_curve.png``,
+Per seed, ``OUT/seed-S/``: ``state-STAGE-CHUNK.eqx`` + ``progress.json`` (resume), ``log.csv``
+(one row per chunk: stage, env steps, evaluation return, validation score, the wall time of the
+chunk and of its validation), ``learning_curve.png``,
 ``checkpoint/`` (last policy), ``best/`` (validation-selected), ``STAGE-end/`` (each stage's last
 policy). ``OUT/recipe.json`` records the recipe; resuming with another recipe is refused.
 """
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
@@ -31,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import check_int, json_default, jsonable, write_csv
+from .common import check_int, finite_json, json_default, jsonable, write_csv
 from .recipe import Recipe, Stage, stage_env_kwargs
 
 VALIDATION_SEED = 80_000  # validation plants: split(PRNGKey(80000), plants); the benchmark holds out 90000
@@ -66,14 +68,11 @@ def validation_score(members: list[dict]) -> dict:
     results: ``score`` = the mean over plants of chi (5.31), a plant with an undefined index
     (chi NaN: a transition never completed) counting 0; also ``chi`` (per plant),
     ``spec_met`` (spec entries met, of 18, per plant), ``actuations`` and ``air_g`` (means)."""
-    from epcjax.control import indices as I
+    from .benchmark import spec_met
 
     chis = [float(m["chi"]) if m.get("chi") is not None and math.isfinite(float(m["chi"])) else float("nan")
             for m in members]  # fmt: skip
-    def passed(m, n):
-        return m.get(n) is not None and math.isfinite(float(m[n])) and float(m[n]) <= I.SPEC[n] + 1e-12
-
-    met = [sum(passed(m, n) for n in I.INDEX_NAMES) for m in members]
+    met = [sum(spec_met(m).values()) for m in members]
     score = float(np.mean([c if math.isfinite(c) else 0.0 for c in chis]))
     return {"score": score, "chi": chis, "spec_met": met,
             "actuations": float(np.mean([m["actuations"] for m in members])),
@@ -103,19 +102,26 @@ def _write_atomic(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
+def state_name(progress: dict) -> str:
+    """The file name of the train state that resumes at ``progress``'s stage and chunk."""
+    return f"state-{int(progress['stage'])}-{int(progress['chunk'])}.eqx"
+
+
 def save_state(seed_dir: Path, ts, progress: dict) -> None:
-    """Write the train state (``state.eqx``, every leaf of the pytree) and then ``progress.json``
-    (which names the state's stage and chunk), each atomically: a kill leaves the previous pair or
-    the new one."""
+    """Write the train state (every leaf of the pytree) to `state_name` of ``progress``, then
+    ``progress.json`` naming it, each atomically, then delete the older state files: a kill at
+    any point leaves a ``progress.json`` whose state file exists and matches it."""
     import equinox as eqx
 
-    tmp = seed_dir / "state.eqx.tmp"
-    with open(tmp, "wb") as fh:
-        eqx.tree_serialise_leaves(fh, ts)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, seed_dir / "state.eqx")
+    name = state_name(progress)
+    buf = io.BytesIO()
+    eqx.tree_serialise_leaves(buf, ts)
+    _write_atomic(seed_dir / name, buf.getvalue())
+    progress["state_file"] = name
     _write_atomic(seed_dir / "progress.json", json.dumps(progress, indent=1, default=json_default).encode())
+    for old in seed_dir.glob("state-*.eqx"):
+        if old.name != name:
+            old.unlink()
 
 
 def load_progress(seed_dir: Path) -> dict | None:
@@ -132,15 +138,15 @@ def load_progress(seed_dir: Path) -> dict | None:
     return prog
 
 
-def restore_state(seed_dir: Path, template):
-    """The train state in ``seed_dir/state.eqx``, read into ``template``'s structure (leaf
-    shapes and dtypes checked); ValueError if it is missing, truncated or of another env, action
-    coding or network."""
+def restore_state(path: Path, template):
+    """The train state in ``path`` (a state file of `save_state`), read into ``template``'s
+    structure (leaf shapes and dtypes checked); ValueError if it is missing, truncated or of
+    another env, action coding or network."""
     import equinox as eqx
 
-    p = seed_dir / "state.eqx"
+    p = Path(path)
     if not p.is_file():
-        raise CheckpointError(f"missing training state {str(p)!r}; delete {str(seed_dir)!r} to start this seed again")
+        raise CheckpointError(f"missing training state {str(p)!r}; delete {str(p.parent)!r} to start this seed again")
     try:
         with open(p, "rb") as fh:
             ts = eqx.tree_deserialise_leaves(fh, template)
@@ -204,8 +210,8 @@ def run_recipe(recipe: Recipe, out_dir, seeds=None, progress: bool = True) -> di
         summary = {int(k): v for k, v in json.loads(sfile.read_text()).items()}
     for s in seeds:
         summary[s] = train_seed(recipe, out / f"seed-{s}", s, progress=progress)
-        _write_atomic(sfile, json.dumps({str(k): v for k, v in sorted(summary.items())}, indent=1,
-                                        default=json_default).encode())  # fmt: skip
+        _write_atomic(sfile, json.dumps(finite_json({str(k): v for k, v in sorted(summary.items())}), indent=1,
+                                        default=json_default, allow_nan=False).encode())  # fmt: skip
     learning_curves_png(out, out / "learning_curves.png", f"{recipe.name}: every seed")
     return summary
 
@@ -215,7 +221,6 @@ def train_seed(recipe: Recipe, seed_dir: Path, seed: int, progress: bool = True)
     from tqdm.auto import tqdm
 
     from .policy import from_rejax_ppo, save
-    from .ppo import build_ppo
 
     seed_dir.mkdir(parents=True, exist_ok=True)
     prog = load_progress(seed_dir)
@@ -236,11 +241,11 @@ def train_seed(recipe: Recipe, seed_dir: Path, seed: int, progress: bool = True)
             if j < prog["stage"]:
                 continue
             env_kw = stage_env_kwargs(recipe, st)
-            run = build_ppo(st.env_id, env_kw, st.ppo, chunk_steps=st.chunk_steps, seed=seed, hidden=recipe.hidden,
-                            activation=recipe.activation, fast_compile=recipe.fast_compile)  # fmt: skip
+            run = stage_run(recipe, j, seed)
             template = run.init(seed + 1000 * j)
             if prog["chunk"] > 0 or (j > 0 and ts_prev is None):
-                ts = restore_state(seed_dir, template if prog["chunk"] > 0 else _previous_template(recipe, j, seed))
+                saved = seed_dir / prog.get("state_file", state_name(prog))
+                ts = restore_state(saved, template if prog["chunk"] > 0 else _previous_template(recipe, j, seed))
                 if prog["chunk"] == 0:
                     ts = carry_over(template, ts)
             elif ts_prev is not None:
@@ -258,11 +263,13 @@ def train_seed(recipe: Recipe, seed_dir: Path, seed: int, progress: bool = True)
                 steps += st.chunk_steps
                 row = {"stage": st.name, "chunk": c, "env_steps": steps, "chunk_s": dt,
                        "eval_return_mean": float(np.mean(ret)), "eval_return_std": float(np.std(ret)),
-                       "val_score": float("nan"), "val_spec_met": float("nan")}  # fmt: skip
+                       "val_score": float("nan"), "val_spec_met": float("nan"), "val_s": 0.0}  # fmt: skip
                 pol = from_rejax_ppo(run.algo, ts)
                 last = c == n_chunks - 1
                 if last or (st.validate_every and (c + 1) % st.validate_every == 0):
+                    t_val = time.perf_counter()
                     v = validate(pol, recipe)
+                    row["val_s"] = time.perf_counter() - t_val
                     row["val_score"], row["val_spec_met"] = v["score"], float(np.mean(v["spec_met"]))
                     if prog["best"] is None or v["score"] > prog["best"]["score"]:
                         prog["best"] = {**v, "stage": st.name, "chunk": c, "env_steps": row["env_steps"]}
@@ -288,19 +295,31 @@ def train_seed(recipe: Recipe, seed_dir: Path, seed: int, progress: bool = True)
     return summary
 
 
+_RUNS: dict = {}
+
+
+def stage_run(recipe: Recipe, j: int, seed: int):
+    """`training.ppo.build_ppo` of stage ``j`` for ``seed``, built once per process for the same
+    recipe settings (`Recipe.as_dict`): a resumed or repeated run in the same process reuses its
+    compiled chunk instead of compiling it again."""
+    from .ppo import build_ppo
+
+    key = (json.dumps(recipe.as_dict(), sort_keys=True, default=json_default), j, seed)
+    if key not in _RUNS:
+        st = recipe.stages[j]
+        _RUNS[key] = build_ppo(st.env_id, stage_env_kwargs(recipe, st), st.ppo, chunk_steps=st.chunk_steps, seed=seed,
+                               hidden=recipe.hidden, activation=recipe.activation,
+                               fast_compile=recipe.fast_compile)  # fmt: skip
+    return _RUNS[key]
+
+
 def _n_chunks(st: Stage) -> int:
     return int(math.ceil(st.steps / st.chunk_steps))
 
 
 def _previous_template(recipe: Recipe, j: int, seed: int):
     """A fresh train state of stage ``j - 1`` (the structure the saved state of its end has)."""
-    from .ppo import build_ppo
-
-    st = recipe.stages[j - 1]
-    run = build_ppo(st.env_id, stage_env_kwargs(recipe, st), st.ppo, chunk_steps=st.chunk_steps, seed=seed,
-                    hidden=recipe.hidden, activation=recipe.activation, eval_episodes=0,
-                    fast_compile=recipe.fast_compile)  # fmt: skip
-    return run.init(seed + 1000 * (j - 1))
+    return stage_run(recipe, j - 1, seed).init(seed + 1000 * (j - 1))
 
 
 def learning_curve_png(log: list[dict], path: Path, title: str) -> Path:

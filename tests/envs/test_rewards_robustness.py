@@ -24,7 +24,7 @@ def m1(m1_env, short_ref):
     key = jax.random.PRNGKey(1)
 
     def step(state, a, params=None):
-        obs, st2, r, te, tr, info = env._step_fn(key, state, np.asarray(a, float), env.params if params is None else params)
+        _, obs, st2, r, te, tr, info = env._keyed_step(key, state, np.asarray(a, float), env.params if params is None else params)
         return np.asarray(obs), st2, float(r), {k: np.asarray(v) for k, v in info.items()}
 
     return env, s0, step
@@ -146,10 +146,10 @@ def test_solver_failure_is_reported_truncates_and_holds_the_state(m2_env):
                        np.asarray(good.y)[:3], 0.005, n_save=2, throw=False)  # fmt: skip
     assert int(raw.result_code) != 0 or not np.all(np.isfinite(np.asarray(raw.y)))
     key = jax.random.PRNGKey(0)
-    _, ok_state, _, te0, tr0, ok = env._step_fn(key, good, np.array([1.0]), env.params)
+    _, _, ok_state, _, te0, tr0, ok = env._keyed_step(key, good, np.array([1.0]), env.params)
     assert not bool(ok["failure"]) and not bool(tr0) and not bool(ok_state.failed)
     assert float(ok["p_ch"]) != float(np.asarray(good.y)[1])  # the healthy step moves the plant
-    obs, s1, r, te, tr, info = env._step_fn(key, bad, np.array([1.0]), env.params)
+    _, obs, s1, r, te, tr, info = env._keyed_step(key, bad, np.array([1.0]), env.params)
     assert bool(info["failure"]) and bool(info["done"]) and bool(tr) and not bool(te)
     assert int(info["episode_length"]) == int(bad.k) + 1
     # the interval's end state is the held one, bit for bit (the step then auto-resets: s1 is the

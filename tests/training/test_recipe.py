@@ -67,8 +67,9 @@ class Killed(Exception):
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    """An uninterrupted run, and the same recipe killed right after the state at the end of
-    stage a was written, then resumed in a new call."""
+    """An uninterrupted run, and the same recipe killed at the worst moment of a save: after the
+    state of stage b's only chunk was written, before the ``progress.json`` naming it (which still
+    points at the state of stage a's end); then resumed in a new call."""
     import training.recipe_run as R
 
     base = tmp_path_factory.mktemp("recipe")
@@ -77,21 +78,23 @@ def runs(tmp_path_factory):
     R.run_recipe(recipe, full, progress=False)
 
     killed = base / "killed"
-    real_save = R.save_state
+    real_write = R._write_atomic
     calls = []
 
-    def save_then_die(seed_dir, ts, progress):
-        real_save(seed_dir, ts, progress)
-        calls.append(dict(progress))
-        if len(calls) == 2:  # stage a has two chunks: this is the state at its end
-            raise Killed
+    def die_before_third_progress(path, data):
+        if path.name == "progress.json":
+            calls.append(path)
+            if len(calls) == 3:  # after chunks a0, a1 and b0: b0's state is on disk, its progress is not
+                raise Killed
+        real_write(path, data)
 
-    R.save_state = save_then_die
+    R._write_atomic = die_before_third_progress
     try:
         with pytest.raises(Killed):
             R.run_recipe(recipe, killed, progress=False)
     finally:
-        R.save_state = real_save
+        R._write_atomic = real_write
+    assert sorted(p.name for p in (killed / "seed-0").glob("state-*.eqx")) == ["state-1-0.eqx", "state-2-0.eqx"]
     at_kill = json.loads((killed / "seed-0" / "progress.json").read_text())
     R.run_recipe(recipe, killed, progress=False)
     return recipe, full, killed, at_kill
@@ -99,13 +102,15 @@ def runs(tmp_path_factory):
 
 def test_a_run_killed_at_a_stage_boundary_resumes_to_the_uninterrupted_result(runs):
     recipe, full, killed, at_kill = runs
-    assert (at_kill["stage"], at_kill["chunk"], at_kill["done"]) == (1, 0, False)  # killed between the stages
+    # progress still at the stage boundary: the resume restores stage a's end state, hands it over
+    assert (at_kill["stage"], at_kill["chunk"], at_kill["done"], at_kill["state_file"]) == (1, 0, False, "state-1-0.eqx")
+    assert [p.name for p in (killed / "seed-0").glob("state-*.eqx")] == ["state-2-0.eqx"]  # older ones deleted
     for sub in ("best", "checkpoint", "a-end", "b-end"):
         a, b = _arrays(full / "seed-0" / sub), _arrays(killed / "seed-0" / sub)
         assert a.keys() == b.keys()
         for k in a:
             np.testing.assert_array_equal(a[k], b[k], err_msg=f"{sub}/{k}")
-    strip = lambda rows: [{k: v for k, v in r.items() if k != "chunk_s"} for r in rows]  # noqa: E731
+    strip = lambda rows: [{k: v for k, v in r.items() if k not in ("chunk_s", "val_s")} for r in rows]  # noqa: E731
     log_full = json.loads((full / "seed-0" / "progress.json").read_text())["log"]
     log_killed = json.loads((killed / "seed-0" / "progress.json").read_text())["log"]
     assert strip(log_full) == strip(log_killed)
@@ -117,7 +122,10 @@ def test_a_run_killed_at_a_stage_boundary_resumes_to_the_uninterrupted_result(ru
     assert best["validation"]["score"] == max(val[1], val[2])
     assert (full / "seed-0" / "learning_curve.png").stat().st_size > 0
     assert (full / "learning_curves.png").stat().st_size > 0
-    summary = json.loads((full / "summary.json").read_text())
+    def no_nan(c):
+        raise AssertionError(f"summary.json is not strict JSON: {c}")
+
+    summary = json.loads((full / "summary.json").read_text(), parse_constant=no_nan)
     assert summary["0"]["best"]["score"] == best["validation"]["score"]
 
 
@@ -166,16 +174,17 @@ def test_a_damaged_or_foreign_state_and_another_recipe_are_refused(runs, tmp_pat
     seed_dir = tmp_path / "seed-0"
     seed_dir.mkdir()
     template = _init(recipe, 0, 0)
-    with pytest.raises(R.CheckpointError, match=r"missing training state .*state\.eqx"):
-        R.restore_state(seed_dir, template)
-    good = (full / "seed-0" / "state.eqx").read_bytes()
-    (seed_dir / "state.eqx").write_bytes(good[: len(good) // 2])
-    with pytest.raises(R.CheckpointError, match=r"cannot restore .*state\.eqx"):
-        R.restore_state(seed_dir, template)
+    state = seed_dir / "state-0-1.eqx"
+    with pytest.raises(R.CheckpointError, match=r"missing training state .*state-0-1\.eqx"):
+        R.restore_state(state, template)
+    good = (full / "seed-0" / "state-2-0.eqx").read_bytes()
+    state.write_bytes(good[: len(good) // 2])
+    with pytest.raises(R.CheckpointError, match=r"cannot restore .*state-0-1\.eqx"):
+        R.restore_state(state, template)
     # the end state of stage b (4 envs) is not a state of stage a (8 envs)
-    (seed_dir / "state.eqx").write_bytes(good)
-    with pytest.raises(R.CheckpointError, match=r"state\.eqx"):
-        R.restore_state(seed_dir, template)
+    state.write_bytes(good)
+    with pytest.raises(R.CheckpointError, match=r"state-0-1\.eqx"):
+        R.restore_state(state, template)
     (seed_dir / "progress.json").write_text("{not json")
     with pytest.raises(R.CheckpointError, match=r"corrupt training state .*progress\.json"):
         R.load_progress(seed_dir)

@@ -111,7 +111,7 @@ def _run_recipe(args: argparse.Namespace) -> int:
     best = {s: (v["best"] or {}).get("score") for s, v in summary.items()}
     print(json.dumps({"recipe": recipe.name, "best_validation_score": best}, indent=1))
     print(f"wrote {out}/recipe.json, {out}/summary.json and per seed {out}/seed-S/ (best/, checkpoint/, log.csv, "
-          "learning_curve.png, state.eqx)")
+          "learning_curve.png, state-STAGE-CHUNK.eqx)")
     return 0
 
 
