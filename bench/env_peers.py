@@ -108,8 +108,10 @@ def accuracy(n_steps: int, seeds: list[int], cvodes_tols: list[float], env_tols:
 
 def parts(n: int, seed: int, rounds: int = 5) -> dict:
     """Where a make_vec step's time goes at batch ``n``: the whole vector step against the split
-    interval alone (vmapped over the same states and duties), and the solver steps per lane of the
-    valve and chamber blocks (the vmapped loops run until their slowest lane is done)."""
+    interval alone (vmapped over the same states, duties and per-lane plant parameters, as the env
+    runs it; and with one plant shared by every lane, the cost of the per-lane parameters), and the
+    solver steps per lane of the valve and chamber blocks (the vmapped loops run until their
+    slowest lane is done)."""
     import jax
     import jax.numpy as jnp
 
@@ -131,8 +133,14 @@ def parts(n: int, seed: int, rounds: int = 5) -> dict:
         y1, fine = split_interval(plant, on, t_off, y, peers.TS, config=env.params.config, meters=True)
         return y1, fine["valve_steps"], fine["chamber_steps"]
 
+    def own(plant_p, y, on, t_off):  # as the env runs it: each lane its own plant parameters
+        m = env.core.plant_model(plant_p, env.params.smoothing)
+        return split_interval(m, on, t_off, y, peers.TS, config=env.params.config, meters=True)[0]
+
     split = jax.jit(jax.vmap(one))
+    split_own = jax.jit(jax.vmap(own))
     out = jax.block_until_ready(split(state.y, cmd.on, cmd.t_off))
+    jax.block_until_ready(split_own(state.plant, state.y, cmd.on, cmd.t_off))
 
     def median_time(fn):
         ts = []
@@ -147,9 +155,11 @@ def parts(n: int, seed: int, rounds: int = 5) -> dict:
         return env.step(acts)[0]
 
     t_env = median_time(env_step)
-    t_split = median_time(lambda: split(state.y, cmd.on, cmd.t_off))
+    t_split = median_time(lambda: split_own(state.plant, state.y, cmd.on, cmd.t_off))
+    t_one = median_time(lambda: split(state.y, cmd.on, cmd.t_off))
     vs, cs = np.asarray(out[1]), np.asarray(out[2])
     return {"batch": n, "env_step_s": t_env, "split_s": t_split, "split_share": t_split / t_env,
+            "split_one_plant_s": t_one,
             "valve_steps_mean": float(vs.mean()), "valve_steps_max": int(vs.max()),
             "chamber_steps_mean": float(cs.mean()), "chamber_steps_max": int(cs.max())}  # fmt: skip
 
@@ -281,8 +291,10 @@ def render(p: dict) -> str:
     if w:
         lock = w["valve_steps_max"] / w["valve_steps_mean"]
         L += [f"Where a make_vec step's time goes at batch {w['batch']}: the step {w['env_step_s'] * 1e3:.0f} ms, the "
-              f"split interval alone (vmapped, same states and duties) {w['split_s'] * 1e3:.0f} ms "
-              f"({100 * w['split_share']:.0f} %). Solver steps per lane: valve blocks {w['valve_steps_mean']:.1f} on "
+              f"split interval alone (vmapped, same states, duties and per-lane plant parameters) "
+              f"{w['split_s'] * 1e3:.0f} ms ({100 * w['split_share']:.0f} %)"
+              + (f"; with one plant shared by the lanes {w['split_one_plant_s'] * 1e3:.0f} ms"
+                 if "split_one_plant_s" in w else "") + f". Solver steps per lane: valve blocks {w['valve_steps_mean']:.1f} on "
               f"average, {w['valve_steps_max']} for the slowest of {4 * w['batch']}; chamber block "
               f"{w['chamber_steps_mean']:.1f} / {w['chamber_steps_max']}. The vmapped loops run to their slowest "
               f"lane, so every lane pays {lock:.1f}x its own valve steps: a scheme that did only each lane's own "
