@@ -1,4 +1,4 @@
-"""The policy benchmark: SMC3 vs the learned policies on the Section 5.6 tests on M0.
+"""The policy benchmark: SMC3 and SMC4 vs the learned policies on the Section 5.6 tests on M0.
 
 Every policy drives the same M0 env (``action="flow"``: the agent's sigma_v fraction goes
 through the dynamic decomposition with the measured valve characteristics, Section 5.4.2; the
@@ -7,7 +7,9 @@ valve, power-stage and chamber dynamics run inside each 5 ms step; 1 ms output g
 * ``nominal``: MODEL.md's plant, no sensor noise (Table 5.1's setting), and
 * ``randomized``: ``n_plants`` held-out plants (``randomize`` of the way into the boxes of
   V_d, Fl_scale, mu_pst and IC2; PRNG keys 90000+ never used in training) with sensor noise
-  ``noise`` x Table 2.7 on the learned policies' observations (SMC3 reads the true state);
+  ``noise`` x Table 2.7 on the sensors: the learned policies' observations and SMC4's
+  measurements (SMC3 reads the true state and runs noise-free; SMC4 is the same SMC behind the
+  high-gain observer of Section 5.5, `training.baselines.ObserverSMCPolicy`);
 
 and `epcjax.control.benchmark.evaluate` computes the Table 5.1 indices, chi (5.31), the valve
 actuations (R7) and the air (R8). Results: ``policies.json``, ``policies.md`` and one PNG per
@@ -113,7 +115,8 @@ def run_benchmark(checkpoints: dict, out_dir=None, n_plants: int = 4, randomize:
                   noise: float | tuple[float, ...] = 0.1, t_max: float | None = None, include_smc: bool = True,
                   progress: bool = True, pulses: list[tuple[str, float]] = (), integrator: str = "adaptive",
                   plot_policies: tuple[str, ...] = ()) -> dict:  # fmt: skip
-    """Evaluate SMC3 and the checkpoints; returns the JSON-able results (and writes them).
+    """Evaluate SMC3, SMC4 (``include_smc``) and the checkpoints; returns the JSON-able results
+    (and writes them).
 
     ``noise``: one factor (the setting ``randomized``) or several (one setting ``randomized,
     noise X`` each, on the same plants). ``integrator``: the M0 plant step (`m0_env`).
@@ -122,12 +125,14 @@ def run_benchmark(checkpoints: dict, out_dir=None, n_plants: int = 4, randomize:
     row `pulse_name` (name, fraction). ``plot_policies``: the policies of the Section 5.6
     figures (`plots_56`; default: every policy).
     """
-    from .baselines import smc_policy
+    from .baselines import smc_observer_policy, smc_policy
 
     core, params = m0_env(integrator=integrator)
     policies = {}
     if include_smc:
         policies["SMC3"] = (smc_policy(core, params, name="SMC3"), {"algo": "smc", "privileged": "true state"})
+        policies["SMC4"] = (smc_observer_policy(core, params, name="SMC4"),
+                            {"algo": "smc", "privileged": "none (high-gain observer, measured x, p_ch, p_sup)"})
     policies.update(load_policies(checkpoints, core, params))
     for name, frac in pulses:
         if name not in policies:
@@ -153,7 +158,7 @@ def run_benchmark(checkpoints: dict, out_dir=None, n_plants: int = 4, randomize:
                                                                                     "pulse_fraction")}}  # fmt: skip
         for sname, (p, keys) in settings.items():
             p = p.replace(pulse_fraction=meta.get("pulse_fraction", 0.0))
-            if meta.get("algo") == "smc" and sname.startswith("randomized"):
+            if meta.get("privileged") == "true state" and sname.startswith("randomized"):
                 # the privileged full-state baseline (Table 5.1's setting) runs noise-free: its measured
                 # p_ch, p_sup (flow limits, decomposition, modulator) are exact too
                 p = p.replace(noise=0.0)
@@ -248,7 +253,8 @@ def paired(results: dict, baseline: str = "SMC3") -> dict:
     defined (``n``); a policy with an undefined chi (an index never reached) counts 0 in
     ``chi_mean_nan0``. ``actuations_ratio``, ``air_ratio``: mean of the per-plant ratios.
     ``all_spec_plants``: plants on which every one of the 18 entries is met. ``target``: each
-    criterion met (bool) and ``all``."""
+    criterion met (bool) and ``all``; None for the SMC baselines (meta ``algo == "smc"``: the
+    target is for learned policies)."""
     from epcjax.control import indices as I
 
     pols = results["policies"]
@@ -283,6 +289,8 @@ def paired(results: dict, baseline: str = "SMC3") -> dict:
                              "actuations": row["actuations_ratio"] <= TARGET["actuations_ratio"],
                              "air": row["air_ratio"] <= TARGET["air_ratio"]}  # fmt: skip
             row["target"]["all"] = all(row["target"].values())
+            if pr.get("meta", {}).get("algo") == "smc":
+                row["target"] = None  # the target is for learned policies
             rows[name] = row
         out[sname] = rows
     return out
@@ -309,11 +317,14 @@ def paired_markdown(pair: dict, baseline: str = "SMC3") -> str:
                   "air / SMC3's | entries failed (plants) | target |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
         for name, r in rows.items():
             failed = ", ".join(f"{n} {k}" for n, k in r["entries_failed"].items() if k) or "-"
-            tgt = "met" if r["target"]["all"] else "not met (" + ", ".join(k for k, v in r["target"].items()
-                                                                          if k != "all" and not v) + ")"  # fmt: skip
+            if r["target"] is None:
+                tgt = "-"
+            else:
+                tgt = "met" if r["target"]["all"] else "not met (" + ", ".join(k for k, v in r["target"].items()
+                                                                              if k != "all" and not v) + ")"  # fmt: skip
             lines.append(f"| {name} | {r['all_spec_plants']} of {r['members']} | {r['chi_mean_nan0']:.3f} | "
                          f"{r['chi_diff_mean']:+.3f} ± {r['chi_diff_se']:.3f} ({r['n']}) | {r['actuations_ratio']:.2f} | "
-                         f"{r['air_ratio']:.2f} | {failed} | {tgt if name != baseline else '-'} |")  # fmt: skip
+                         f"{r['air_ratio']:.2f} | {failed} | {tgt} |")  # fmt: skip
         lines.append("")
     return "\n".join(lines)
 

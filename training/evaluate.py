@@ -1,8 +1,8 @@
 """Rollouts of policies in the env core, and the Table 5.1 indices of the Section 5.6 tests.
 
-* `rollout`: one episode of ``policy(key, obs, state) -> action`` (jitted chunks of a
-  ``lax.scan`` over `ClutchCore.transition`, a tqdm bar), numpy logs per interval and on the
-  fine grid (``n_sub`` points per interval);
+* `rollout`: one episode of ``policy(key, obs, state) -> action``, or of a `MemoryPolicy`
+  (jitted chunks of a ``lax.scan`` over `ClutchCore.transition`, a tqdm bar), numpy logs per
+  interval and on the fine grid (``n_sub`` points per interval);
 * `batch_rollout`: the same, vmapped over PRNG keys (sensor noise, randomised plants);
 * `as_loop_result`: the logs in the shape of `epcjax.control.loop.LoopResult`, so that
   `epcjax.control.benchmark.evaluate` computes the indices (MODEL.md 7), chi (5.31), the
@@ -13,6 +13,7 @@
 
 from __future__ import annotations
 
+import abc
 import time
 from types import SimpleNamespace
 
@@ -22,6 +23,35 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs.core import TS, ClutchCore, EnvParams
+
+class MemoryPolicy(eqx.Module):
+    """Abstract: a policy that carries a memory from interval to interval (an observer's state).
+
+    ``mem = init_memory(obs, state)`` at the episode start, then ``action, mem = act(key, obs,
+    state, mem)`` every interval; `rollout` carries ``mem`` in its scan. A plain policy is a
+    callable ``policy(key, obs, state) -> action``.
+    """
+
+    @abc.abstractmethod
+    def init_memory(self, obs, state):
+        """The memory at the episode's first interval (a pytree)."""
+
+    @abc.abstractmethod
+    def act(self, key, obs, state, mem):
+        """``(action, mem')`` at this interval."""
+
+
+def init_memory(policy, obs, state):
+    """`MemoryPolicy.init_memory`, or ``()`` for a plain policy."""
+    return policy.init_memory(obs, state) if isinstance(policy, MemoryPolicy) else ()
+
+
+def act(policy, key, obs, state, mem):
+    """``(action, mem')`` of a `MemoryPolicy` or of a plain policy (``mem`` passed through)."""
+    if isinstance(policy, MemoryPolicy):
+        return policy.act(key, obs, state, mem)
+    return policy(key, obs, state), mem
+
 
 LOG_KEYS = ("t", "x_ref", "x_pst", "p_ch", "valves_on", "t_off", "air_kg", "actuations", "reward_track",
             "reward_act", "reward_air", "reward_ic1", "failure", "ic1_violation", "x_fine", "solver_steps")  # fmt: skip
@@ -48,11 +78,12 @@ def _make_scan(core: ClutchCore, policy, chunk: int, batch: bool):
 
     def run(policy, carry, params: EnvParams):
         def body(c, _):
-            key, obs, state, rew = c
+            key, obs, state, rew, mem = c
             key, k_act, k_step = jax.random.split(key, 3)
-            a = policy(k_act, obs, state)
+            a, mem = act(policy, k_act, obs, state, mem)
             obs, state, r, te, tr, info = core.transition(k_step, state, a, params)
-            return (key, obs, state, rew + r), {k: info[k] for k in LOG_KEYS} | {"reward": r, "action": jnp.asarray(a, float)}
+            return (key, obs, state, rew + r, mem), {k: info[k] for k in LOG_KEYS} | {"reward": r,
+                                                                                     "action": jnp.asarray(a, float)}
 
         return jax.lax.scan(body, carry, None, length=chunk)
 
@@ -78,11 +109,11 @@ def rollout(core: ClutchCore, params: EnvParams, policy, key, n_steps: int | Non
         keys = jnp.asarray(key)
         k0, k1 = jax.vmap(lambda k: tuple(jax.random.split(k)))(keys)
         obs, state = reset(k0, params)
-        carry = (k1, obs, state, jnp.zeros(keys.shape[0]))
+        carry = (k1, obs, state, jnp.zeros(keys.shape[0]), jax.vmap(lambda o, s: init_memory(policy, o, s))(obs, state))
     else:
         k0, k1 = jax.random.split(key)
         obs, state = reset(k0, params)
-        carry = (k1, obs, state, jnp.zeros(()))
+        carry = (k1, obs, state, jnp.zeros(()), init_memory(policy, obs, state))
     parts = []
     start = time.perf_counter()
     first = None

@@ -114,8 +114,12 @@ def test_paired_differences_and_the_target_check_against_hand_computed_values():
            _member(1.3, 1000, 0.010, fail=("s1", "T1"))]  # fmt: skip
     res = {"settings": {"nominal": {"members": 1}, "plants": {"members": 4}},
            "policies": {"SMC3": {"plants": {"members": base}}, "good": {"plants": {"members": good}},
-                        "bad": {"plants": {"members": bad}}}}  # fmt: skip
+                        "bad": {"plants": {"members": bad}},
+                        "SMC4": {"meta": {"algo": "smc"}, "plants": {"members": good}}}}  # fmt: skip
     out = paired(res)
+    # the target is for learned policies: none for an SMC baseline, whose paired figures stay
+    assert out["plants"]["SMC4"]["target"] is None
+    assert out["plants"]["SMC4"]["chi_diff_mean"] == pytest.approx(out["plants"]["good"]["chi_diff_mean"])
     assert list(out) == ["plants"]  # a single-member setting has no paired statistics
     g, b = out["plants"]["good"], out["plants"]["bad"]
     d = np.array([0.5, 0.5, 0.45, 0.45])

@@ -1,4 +1,4 @@
-"""``epcjax benchmark-policies``: SMC3 vs the PPO and gradient-trained policies on M0."""
+"""``epcjax benchmark-policies``: SMC3 and SMC4 vs the PPO and gradient-trained policies on M0."""
 
 from __future__ import annotations
 
@@ -10,7 +10,8 @@ from epcjax.cli import int_at_least, nonnegative_float, unit_fraction
 def register(sub) -> None:
     p = sub.add_parser(
         "benchmark-policies",
-        help="Evaluate SMC3, a PPO and a gradient-trained policy on the Section 5.6 tests on M0 (Markdown + JSON + plots).",
+        help="Evaluate SMC3, SMC4, a PPO and a gradient-trained policy on the Section 5.6 tests on M0 (Markdown + JSON + "
+        "plots).",
         description="Nominal plant plus held-out randomised plants; writes OUT/policies.json, OUT/policies.md and "
         "OUT/policies-<test>.png. Expensive on a CPU: about 10 ms per M0 step and policy.",
     )
@@ -18,7 +19,7 @@ def register(sub) -> None:
     p.add_argument("--apg", default=None, help="gradient-trained (APG) checkpoint directory")
     p.add_argument("--extra", action="append", default=[], metavar="NAME=DIR", help="more checkpoints")
     p.add_argument("--pulse", action="append", default=[], metavar="NAME=FRACTION",
-                   help="policy NAME (SMC3, PPO, APG or an --extra name) once more behind the env's sigma-delta "
+                   help="policy NAME (SMC3, SMC4, PPO, APG or an --extra name) once more behind the env's sigma-delta "
                         "modulator with this pulse fraction in (0, 1] (EnvParams.pulse_fraction; repeatable)")
     p.add_argument("--plants", type=int_at_least(1), default=4, help="held-out randomised plants (default 4)")
     p.add_argument("--randomize", type=unit_fraction, default=0.5, help="randomisation strength (default 0.5)")
@@ -34,7 +35,7 @@ def register(sub) -> None:
     p.add_argument("--plot", action="append", default=[], metavar="NAME",
                    help="policies of the Section 5.6 figures section56-<test>.png (repeatable; default all)")
     p.add_argument("--quick", action="store_true", help="first 3 s of each test only")
-    p.add_argument("--no-smc", action="store_true", help="leave out SMC3")
+    p.add_argument("--no-smc", action="store_true", help="leave out SMC3 and SMC4")
     p.add_argument("--out", default="epcjax-out/policies", help="output directory (default epcjax-out/policies)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -96,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
     from training.benchmark import pulse_name
 
     ck = parse_checkpoints(args)
-    names = {k for k, v in ck.items() if v is not None} | (set() if args.no_smc else {"SMC3"})
+    names = {k for k, v in ck.items() if v is not None} | (set() if args.no_smc else {"SMC3", "SMC4"})
     pulses = parse_pulses(args, names)
     unknown = [n for n in args.plot if n not in names and n not in {pulse_name(k, f) for k, f in pulses}]
     if unknown:
