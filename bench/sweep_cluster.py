@@ -92,13 +92,20 @@ def bench_model(name, scenario, grid, chunk, workers, t1, tmp: Path) -> dict:
     mesh = np.meshgrid(*grid.values(), indexing="ij")
     members = [dict(zip(grid, vals)) for vals in zip(*[m.reshape(-1) for m in mesh])]
     members = members[: 2 * row["batch"]]  # two chunks of the same batch size: the same executable
+    saved = os.environ.get("EPCJAX_COMPILE_CACHE")
     for label, cc in (("no_cache", None), ("cache", cache)):
         # the worker process inherits this: off means no cache at all (not the default folder)
         os.environ["EPCJAX_COMPILE_CACHE"] = "0" if cc is None else "1"
-        with local_cluster(1) as cluster, Client(cluster) as client:
-            client.wait_for_workers(1)
-            r = sweep(model, scenario, members=members, chunk_size=row["batch"], t1=t1, progress=False,
-                      out=tmp / f"{name}-first-{label}.zarr", client=client, compile_cache=cc)  # fmt: skip
+        try:
+            with local_cluster(1) as cluster, Client(cluster) as client:
+                client.wait_for_workers(1)
+                r = sweep(model, scenario, members=members, chunk_size=row["batch"], t1=t1, progress=False,
+                          out=tmp / f"{name}-first-{label}.zarr", client=client, compile_cache=cc)  # fmt: skip
+        finally:  # the caller's setting back, for the rows that follow
+            if saved is None:
+                os.environ.pop("EPCJAX_COMPILE_CACHE", None)
+            else:
+                os.environ["EPCJAX_COMPILE_CACHE"] = saved
         tasks = sorted(r.meta["tasks"], key=lambda s: s["chunk"])
         row[f"first_chunk_{label}_s"] = tasks[0]["solve_s"]
         row[f"warm_chunk_{label}_s"] = tasks[1]["solve_s"]

@@ -111,11 +111,16 @@ class PchipTable(LoadCharacteristic):
         ends = jnp.stack([x0, xn])
         f_end = self._pchip(ends)
         s_end = self._pchip(ends, derivative=1)
-        flat = jnp.clip(x, x0, xn).reshape(-1)
+        # clamped with where, not jnp.clip (whose derivative is 1/2 at a tie: half the slope at the end knots)
+        flat = jnp.where(x < x0, x0, jnp.where(x > xn, xn, x)).reshape(-1)
         inner = self._pchip(flat).reshape(x.shape)
         below = f_end[0] + s_end[0] * (x - x0)
         above = f_end[1] + s_end[1] * (x - xn)
         return self.scale * jnp.where(x < x0, below, jnp.where(x > xn, above, inner))
+
+    def potential(self, x):
+        """Antiderivative ``int_0^x force(s) ds`` [J], exact (`FastPchip.potential`)."""
+        return self.precomputed().potential(x)
 
     def precomputed(self) -> "FastPchip":
         """The same characteristic with its Hermite coefficients computed once (`FastPchip`)."""
@@ -158,12 +163,39 @@ class FastPchip(LoadCharacteristic):
         n = xk.shape[0]
         j = jnp.clip(jnp.sum(x[..., None] >= xk[1:-1], axis=-1), 0, n - 2)  # cell, no search loop
         x0 = xk[j]
-        s = (jnp.clip(x, xk[0], xk[-1]) - x0) / (xk[j + 1] - x0)
+        # no clip of x: jnp.clip's derivative is 1/2 at a tie, which would halve the slope at the
+        # end knots; outside the table this branch is finite and not selected
+        s = (x - x0) / (xk[j + 1] - x0)
         c = self.coef[j]
         inner = c[..., 0] + s * (c[..., 1] + s * (c[..., 2] + s * c[..., 3]))
         below = self.f_end[0] + self.s_end[0] * (x - xk[0])
         above = self.f_end[1] + self.s_end[1] * (x - xk[-1])
         return self.scale * jnp.where(x < xk[0], below, jnp.where(x > xk[-1], above, inner))
+
+    def _antiderivative(self, x):
+        """``int_{x_0}^x force(s) ds / scale`` [J], each cell's cubic integrated in closed form."""
+        xk, c = self.x_knots, self.coef
+        n = xk.shape[0]
+        dx = xk[1:] - xk[:-1]
+        # full cells: dx int_0^1 (c0 + c1 s + c2 s^2 + c3 s^3) ds
+        cells = dx * (c[:, 0] + c[:, 1] / 2.0 + c[:, 2] / 3.0 + c[:, 3] / 4.0)
+        before = jnp.concatenate([jnp.zeros(1, cells.dtype), jnp.cumsum(cells)])  # int up to x_j
+        j = jnp.clip(jnp.sum(x[..., None] >= xk[1:-1], axis=-1), 0, n - 2)
+        s = (x - xk[j]) / dx[j]  # unclipped, as in `force`
+        cj = c[j]
+        part = dx[j] * s * (cj[..., 0] + s * (cj[..., 1] / 2.0 + s * (cj[..., 2] / 3.0 + s * cj[..., 3] / 4.0)))
+        inner = before[j] + part
+        lo, hi = x - xk[0], x - xk[-1]
+        below = lo * (self.f_end[0] + 0.5 * self.s_end[0] * lo)
+        above = before[-1] + hi * (self.f_end[1] + 0.5 * self.s_end[1] * hi)
+        return jnp.where(x < xk[0], below, jnp.where(x > xk[-1], above, inner))
+
+    def potential(self, x):
+        """Antiderivative ``int_0^x force(s) ds`` [J] in closed form (the cells' cubics and the
+        linear ends integrated exactly): its x-derivative is the force to rounding, which the
+        energy function's dV/dt (4.26) relies on."""
+        x = jnp.asarray(x, dtype=float)
+        return self.scale * (self._antiderivative(x) - self._antiderivative(jnp.zeros_like(x)))
 
 
 class CubicFl2(LoadCharacteristic):

@@ -68,21 +68,37 @@ def test_cubic_fl2_model_md_values():
 
 def test_potential_is_antiderivative():
     """The potential against independent antiderivatives: scipy's exact one of the same PCHIP
-    (``PchipInterpolator.antiderivative``) and the cubic's closed form.
+    (``PchipInterpolator.antiderivative``), the linear ends' closed form, and the cubic's.
 
-    The PCHIP potential is a 64-node Gauss-Legendre rule over a C1 piecewise cubic with kinks at
-    the knots: measured 1.7e-5 relative against the exact integral on 0.5..22 mm, bound 5e-5.
-    Its x-derivative (the rule differentiated, not the integrand) is off the force by up to
-    1.7e-3 relative on that grid, bound 3e-3 (the energy function's dV/dt inherits this).
-    Caught: the potential off by a factor 2 (the rule's 0.5 x Jacobian dropped).
+    The PCHIP potential integrates each cell's cubic in closed form, so it matches scipy's to
+    rounding and its x-derivative is the force (the energy function's dV/dt (4.26) relies on it).
+    Caught: the 64-node Gauss-Legendre rule it replaced (derivative off the force by 1.7e-3),
+    a cell integral's 1/3 or 1/4 dropped, the lower limit taken at the first knot instead of 0.
     """
     table = PchipTable.default()
     xs = jnp.linspace(0.5e-3, 22e-3, 120)
     pot = np.asarray(jax.jit(jax.vmap(table.potential))(xs))
     exact = PchipInterpolator(X, F).antiderivative()(np.asarray(xs))  # zero at X[0] = 0
-    np.testing.assert_allclose(pot, exact, rtol=5e-5)
+    np.testing.assert_allclose(pot, exact, rtol=1e-11)
     dP, Fx = (np.asarray(v) for v in jax.jit(jax.vmap(lambda v: (jax.grad(table.potential)(v), table.force(v))))(xs))
-    np.testing.assert_allclose(dP, Fx, rtol=3e-3)
+    np.testing.assert_allclose(dP, Fx, rtol=1e-11)
+    # a table whose first knot is not 0, scaled: int_0^x = A(x) - A(0) with linear ends
+    xk, fk = np.array([2e-3, 5e-3, 9e-3, 14e-3]), np.array([900.0, 3000.0, 3500.0, 6000.0])
+    t2 = PchipTable(xk, fk, scale=1.3)
+    ref = PchipInterpolator(xk, fk)
+    A, s0, s1 = ref.antiderivative(), ref(xk[0], 1), ref(xk[-1], 1)
+
+    def exact2(v):  # the ends extended with the end slopes, as PchipTable.force does
+        lo = np.minimum(v, xk[0]) - xk[0]
+        hi = np.maximum(v, xk[-1]) - xk[-1]
+        return 1.3 * (lo * (fk[0] + 0.5 * s0 * lo) + A(np.clip(v, xk[0], xk[-1])) + hi * (fk[-1] + 0.5 * s1 * hi))
+
+    v = np.linspace(-3e-3, 20e-3, 97)
+    got = np.asarray(jax.jit(jax.vmap(t2.potential))(jnp.asarray(v)))
+    np.testing.assert_allclose(got, exact2(v) - exact2(np.zeros(1)), rtol=1e-10, atol=1e-12)
+    dP2, F2 = (np.asarray(w) for w in jax.vmap(lambda u: (jax.grad(t2.potential)(u), t2.force(u)))(jnp.asarray(v)))
+    np.testing.assert_allclose(dP2, F2, rtol=1e-10)
+
     c = CubicFl2()
     c1, c2, c3 = 1.757567057e6, -2.321384456e8, 9.813212706e9  # MODEL.md 2
     x = np.asarray(xs)
@@ -90,6 +106,17 @@ def test_potential_is_antiderivative():
                                rtol=1e-12)  # fmt: skip
     dPc, Fc = jax.jit(lambda v: (jax.grad(c.potential)(v), c.force(v)))(jnp.asarray(0.0123))
     assert float(dPc) == pytest.approx(float(Fc), rel=1e-12)
+
+
+def test_slope_at_the_end_knots_is_the_end_slope():
+    """d force / dx at exactly the first and last knot is the one-sided PCHIP slope (scipy's),
+    for the table and its precomputed form. Caught: both clamped x with jnp.clip, whose
+    derivative is 1/2 at a tie, and gave half the slope there."""
+    table = PchipTable.default()
+    ref = PchipInterpolator(X, F)
+    for load in (table, table.precomputed()):
+        for xe in (X[0], X[-1]):
+            assert float(jax.grad(load.force)(jnp.asarray(xe))) == pytest.approx(float(ref(xe, 1)), rel=1e-10)
 
 
 def test_user_table_differentiable_in_knots_against_fd():
