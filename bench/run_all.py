@@ -4,7 +4,7 @@
 
 Runs, one after another in fresh processes (so that no two compete for the CPU): bench/solve.py
 (if present), work_precision.py, throughput.py, gradients.py, compile_time.py, m0_env_bound.py,
-split_scheme.py, rosenbrock_paths.py, regression.py, sweep_cluster.py, env_peers.py; each writes
+split_scheme.py, rosenbrock_paths.py, regression.py, sweep_cluster.py, env_peers.py, batch_m0.py; each writes
 bench/results/<name>.json and .md. Then SUMMARY.md: the machine, the key numbers (medians,
 ratios) and each target of the issue marked met or not met. The default is a reduced form
 sized for the shared 2-core machine (M0 work precision on 1e-4..1e-8 with five methods, M0
@@ -44,6 +44,7 @@ BENCHES = {
     "rosenbrock_paths": ["--rounds", "5"],
     "regression": ["--rounds", "6"],
     "sweep_cluster": [],
+    "batch_m0": ["--rounds", "3"],
 }
 FULL = {name: [] for name in BENCHES}
 QUICK = {
@@ -59,6 +60,7 @@ QUICK = {
     "rosenbrock_paths": ["--rounds", "2", "--t1", "0.1"],
     "regression": ["--rounds", "1", "--repeats", "2", "--min-seconds", "0.2"],
     "sweep_cluster": ["--quick"],
+    "batch_m0": ["--batch", "16", "--loop", "4", "--rounds", "1"],
 }
 
 
@@ -84,9 +86,9 @@ def _fmt(v, nd=3):
 
 
 def summary(runs: list[dict]) -> str:
-    wp, tp, gr, ct, sv, eb, ss, rp, rg, sc, envp = (_load(n) for n in (
+    wp, tp, gr, ct, sv, eb, ss, rp, rg, sc, envp, bm = (_load(n) for n in (
         "work_precision", "throughput", "gradients", "compile_time", "solve", "m0_env_bound", "split_scheme",
-        "rosenbrock_paths", "regression", "sweep_cluster", "env_peers"))
+        "rosenbrock_paths", "regression", "sweep_cluster", "env_peers", "batch_m0"))
     mach = next((d["machine"] for d in (wp, tp, gr, ct, sv) if d), {})
     L = ["# Benchmark summary", "",
          f"Machine: {mach.get('cpu')}, {mach.get('cores')} cores **shared with other engineers' jobs** (1-min load "
@@ -278,7 +280,9 @@ def summary(runs: list[dict]) -> str:
                             m0["first_process"]["compile_s"] <= 10))  # fmt: skip
     if envp:
         L += ["## The M0 env against a CVODES env loop (`env_peers.json`)", "", (RESULTS / "env_peers.md").read_text().strip(), ""]
-    L += _env_and_compile_targets(envp, ct, tp)
+    if bm:
+        L += ["## Batch M0 against a CVODES loop (`batch_m0.json`)", "", (RESULTS / "batch_m0.md").read_text().strip(), ""]
+    L += _env_and_compile_targets(envp, ct, tp, bm)
     L += _policy_targets(RESULTS / "rl" / "benchmark-recipe" / "policies.json")
     if sv:
         L += ["## bench/solve.py (default configuration)", "", (RESULTS / "solve.md").read_text().strip(), ""]
@@ -341,7 +345,7 @@ def _policy_targets(path) -> list[str]:
     return L + [""]
 
 
-def _env_and_compile_targets(ep, ct, tp) -> list[str]:
+def _env_and_compile_targets(ep, ct, tp, bm=None) -> list[str]:
     """One table of the M0 env, batch and derivative-compile targets: the peer, the figure, the
     ratio and met / not met."""
     rows = []
@@ -359,7 +363,15 @@ def _env_and_compile_targets(ep, ct, tp) -> list[str]:
                              f"{r['env_steps_per_s']:.0f} env steps/s (x_pst error {r['x_pst_max_um']:.1f} um; "
                              f"{r.get('ratio_vs_matched_cvodes', float('nan')):.2f}x the loop as accurate)",
                              r["ratio_vs_cvodes"], 10.0))  # fmt: skip
-    if tp and "m0" in tp.get("models", {}):
+    if bm:  # side by side, round-robin (bench/batch_m0.py); else the throughput run's row
+        r = bm["ratio_vs_cvodes"]
+        acc = (f"; {bm['ratio_vs_matched_cvodes']:.2f}x the loop as accurate ({bm['matched_cvodes']})"
+               if bm.get("matched_cvodes") else "")  # fmt: skip
+        rows.append((f"vmapped M0, {bm['batch']} lanes >= 10x a CVODES loop of solves",
+                     f"CVODES loop at {bm['base'].split('@')[1]}: {bm['runs_per_s'][bm['base']]:.3g} runs/s",
+                     f"{bm['runs_per_s']['epcjax_batch']:.3g} runs/s (lane error {bm['lane_error']['epcjax_batch']['max']:.1e}"
+                     f"{acc})", r["epcjax_batch"], 10.0))  # fmt: skip
+    elif tp and "m0" in tp.get("models", {}):
         e = tp["models"]["m0"]
         best = max((r for x in e["epcjax"].values() for r in x["rows"] if r["batch"] == 256),
                    key=lambda r: r["ratio_to_cvodes_loop"], default=None)  # fmt: skip
