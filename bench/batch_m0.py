@@ -53,6 +53,27 @@ def runners(tol: float):
     return jax.jit(one), jax.jit(jax.vmap(one))
 
 
+def inverse_cost(batch: int, n: int = 16, iters: int = 200, repeats: int = 5) -> float:
+    """Median cost [us per lane and inverse] of the batch's 16x16 ``jnp.linalg.inv`` (one per
+    Rodas5P step and lane: W^-1, `epcjax.solvers` ``linear_solver="auto"``), ``iters`` of them in
+    one jitted loop (as in the solver: no dispatch per call), on well-conditioned random matrices."""
+    rng = np.random.default_rng(0)
+    W = jnp.asarray(rng.normal(size=(batch, n, n)) + n * np.eye(n))
+
+    @jax.jit
+    def loop(W):
+        # each iteration's matrix depends on the last inverse, so that none is hoisted or dropped
+        return jax.lax.fori_loop(0, iters, lambda i, A: W + 1e-12 * jnp.linalg.inv(A), W)
+
+    jax.block_until_ready(loop(W))
+    walls = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(loop(W))
+        walls.append(time.perf_counter() - t)
+    return 1e6 * float(np.median(walls)) / (iters * batch)
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--batch", type=int, default=256)
@@ -128,6 +149,7 @@ def main(argv=None) -> dict:
         "cvodes_us_per_step": 1e6 * cv_wall / float(np.mean(cv_steps[base])),
     }  # fmt: skip
     parts["batch_gain_per_lane_step"] = parts["us_per_step_alone"] / parts["us_per_lane_step_in_batch"]
+    parts["us_per_lane_inverse"] = inverse_cost(args.batch)
     # a batch in which every lane did only its own steps (no lockstep), at the batch's per-lane cost
     parts["ratio_bound_without_lockstep"] = ratio["epcjax_batch"] * parts["lockstep_factor"]
     # per-lane step cost that 10x the yardstick loop would need at today's step counts (with lockstep)
@@ -161,8 +183,9 @@ def main(argv=None) -> dict:
         f"costs {p['us_per_step_alone']:.1f} us alone and {p['us_per_lane_step_in_batch']:.1f} us per lane inside the "
         f"batch ({p['batch_gain_per_lane_step']:.2f}x from vectorising); the lockstep factor (slowest lane / mean) is "
         f"{p['lockstep_factor']:.3f}, so a batch without lockstep would reach at most "
-        f"{p['ratio_bound_without_lockstep']:.2f}x. 10x the loop at today's step counts needs "
-        f"{p['us_per_lane_step_for_10x']:.1f} us per lane-step.", "",
+        f"{p['ratio_bound_without_lockstep']:.2f}x. Of a lane-step, the 16x16 inverse of W takes "
+        f"{p['us_per_lane_inverse']:.1f} us (timed alone at this batch). 10x the loop at today's step counts "
+        f"needs {p['us_per_lane_step_for_10x']:.1f} us per lane-step.", "",
         f"- vmapped M0 at {args.batch} lanes >= 10x a CVODES loop at {base.split('@')[1]}: "
         f"{'met' if ratio['epcjax_batch'] >= 10 else 'NOT met'} ({ratio['epcjax_batch']:.2f}x)",
     ]  # fmt: skip

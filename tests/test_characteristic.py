@@ -96,7 +96,8 @@ def test_potential_is_antiderivative():
     v = np.linspace(-3e-3, 20e-3, 97)
     got = np.asarray(jax.jit(jax.vmap(t2.potential))(jnp.asarray(v)))
     np.testing.assert_allclose(got, exact2(v) - exact2(np.zeros(1)), rtol=1e-10, atol=1e-12)
-    dP2, F2 = (np.asarray(w) for w in jax.vmap(lambda u: (jax.grad(t2.potential)(u), t2.force(u)))(jnp.asarray(v)))
+    pair = jax.jit(jax.vmap(lambda u: (jax.grad(t2.potential)(u), t2.force(u))))
+    dP2, F2 = (np.asarray(w) for w in pair(jnp.asarray(v)))
     np.testing.assert_allclose(dP2, F2, rtol=1e-10)
 
     c = CubicFl2()
