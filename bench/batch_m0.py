@@ -6,7 +6,8 @@ Each member runs the `clutching` scenario on M0 with the six `peers.SENS_PARAMS`
 to +-10 % (uniform, seed 0, the same sets as bench/throughput.py), 1401 output points. In each
 round, one after another: CasADi CVODES at rtol = atol 1e-6 over ``--loop`` of the sets (a Python
 loop; runs per second do not depend on its length), and at 1e-7 and 1e-8, epcjax's plain
-jitted solve looped over the same sets, and one ``jax.jit(jax.vmap(solve))`` call on ``--batch`` sets, at the loosest
+jitted solve looped over the same sets, and one ``jax.jit(jax.vmap(solve))`` call on ``--batch`` sets (both also
+with ``Rodas5P(linear_solver="arrow")``), at the loosest
 tolerance at which epcjax's nominal run is as accurate as CVODES at 1e-6
 (`_wp.matched_tolerance`). Ratios are medians of the per-round ratios.
 
@@ -37,12 +38,15 @@ from throughput import lambdas
 LABEL = "epcjax rodas5p"
 
 
-def runners(tol: float):
+def runners(tol: float, linear_solver: str = "auto"):
     """(one, batch): the jitted plain solve of one parameter set and its vmap over a batch;
     each returns (y on the output grid, result code, solver steps)."""
     model = epcjax.make_model("m0")
     setup = epcjax.get_scenario("clutching").setup("m0")
     cfg = _wp.config(LABEL, tol)
+    if linear_solver != "auto":
+        cfg = epcjax.SolverConfig(solver=epcjax.Rodas5P(linear_solver=linear_solver), root_finder=cfg.root_finder,
+                                  rtol=tol, atol=tol)  # fmt: skip
 
     def one(lam):
         p = epcjax.params.replace(model.params, **dict(zip(peers.SENS_PARAMS, lam)))
@@ -93,6 +97,7 @@ def main(argv=None) -> dict:
     cvs = {f"cvodes@{t:g}": peers.CasadiPeer("m0", rtol=t, atol=t, sens=peers.SENS_PARAMS) for t in args.cvodes_tols}
     base = f"cvodes@{args.cvodes_tols[0]:g}"
     one, batch = runners(tol)
+    one_arrow, batch_arrow = runners(tol, "arrow")
 
     t = time.perf_counter()
     jax.block_until_ready(one(lam_j[0]))
@@ -100,11 +105,13 @@ def main(argv=None) -> dict:
     t = time.perf_counter()
     jax.block_until_ready(batch(lam_j))
     first_batch = time.perf_counter() - t
+    jax.block_until_ready(one_arrow(lam_j[0]))
+    jax.block_until_ready(batch_arrow(lam_j))
     for cv in cvs.values():
         cv.solve(lam=lams[0])
 
-    walls = {k: [] for k in [*cvs, "epcjax_loop", "epcjax_batch"]}
-    n = {k: args.loop for k in walls} | {"epcjax_batch": args.batch}
+    walls = {k: [] for k in [*cvs, "epcjax_loop", "epcjax_batch", "epcjax_loop_arrow", "epcjax_batch_arrow"]}
+    n = {k: args.loop for k in walls} | {"epcjax_batch": args.batch, "epcjax_batch_arrow": args.batch}
     cv_y, cv_steps = {}, {}
     for rnd in range(args.rounds):
         for k, cv in cvs.items():
@@ -118,6 +125,12 @@ def main(argv=None) -> dict:
         t = time.perf_counter()
         yb, codes, steps = jax.block_until_ready(batch(lam_j))
         walls["epcjax_batch"].append(time.perf_counter() - t)
+        t = time.perf_counter()
+        [jax.block_until_ready(one_arrow(lam_j[i])) for i in range(args.loop)]
+        walls["epcjax_loop_arrow"].append(time.perf_counter() - t)
+        t = time.perf_counter()
+        ya, codes_a, steps_a = jax.block_until_ready(batch_arrow(lam_j))
+        walls["epcjax_batch_arrow"].append(time.perf_counter() - t)
         print(f"round {rnd}: " + ", ".join(f"{k} {v[-1]:.2f} s" for k, v in walls.items()), flush=True)
     one_steps = [int(o[2]) for o in outs]
 
@@ -129,7 +142,8 @@ def main(argv=None) -> dict:
     # lanes and the timed CVODES solves (whose accuracy differs from the nominal run's at the same rtol)
     tight = peers.CasadiPeer("m0", rtol=1e-9, atol=1e-9, sens=peers.SENS_PARAMS)
     refs = [tight.solve(lam=lam).y for lam in lams[: args.loop]]
-    errs = {"epcjax_batch": [peers.error(np.asarray(yb[i]), refs[i], "m0") for i in range(args.loop)]}
+    errs = {"epcjax_batch": [peers.error(np.asarray(yb[i]), refs[i], "m0") for i in range(args.loop)],
+            "epcjax_batch_arrow": [peers.error(np.asarray(ya[i]), refs[i], "m0") for i in range(args.loop)]}
     errs |= {k: [peers.error(y, r, "m0") for y, r in zip(cv_y[k], refs)] for k in cvs}
     lane_error = {k: {"max": float(max(v)), "median": float(np.median(v))} for k, v in errs.items()}
     # the loosest CVODES loop at least as accurate as the batch's lanes (max over the sets)
@@ -158,12 +172,19 @@ def main(argv=None) -> dict:
                "batch": args.batch, "loop": args.loop, "rounds": args.rounds, "tol": tol, "base": base,
                "nominal_error": ep_err, "cvodes_error_at_1e-6": cv_err,
                "first_call_s": {"epcjax_one": first_one, "epcjax_batch": first_batch},
-               "walls": walls, "runs_per_s": med, "ratio_vs_cvodes": ratio, "failures": int(np.sum(codes != 0)),
+               "walls": walls, "runs_per_s": med, "ratio_vs_cvodes": ratio,
+               "failures": int(np.sum(codes != 0)) + int(np.sum(np.asarray(codes_a) != 0)),
+               "arrow": {"batch_speedup": float(np.median([a / b for a, b in zip(rate["epcjax_batch_arrow"], rate["epcjax_batch"])])),
+                         "loop_speedup": float(np.median([a / b for a, b in zip(rate["epcjax_loop_arrow"], rate["epcjax_loop"])])),
+                         "same_steps": bool(np.array_equal(np.asarray(steps_a), steps)),
+                         "max_scaled_diff": float(np.max(np.abs(np.asarray(ya) - np.asarray(yb)) / peers.SCALE["m0"]))},
                "lane_error": lane_error, "matched_cvodes": matched, "ratio_vs_matched_cvodes": ratio_matched,
                "parts": parts}  # fmt: skip
     p, le = parts, lane_error
     rows = [(f"CVODES loop (CasADi), rtol = atol {k.split('@')[1]}, {args.loop} solves", k) for k in cvs]
-    rows += [(f"epcjax plain solve, loop of {args.loop}", "epcjax_loop"), (f"epcjax vmapped, batch {args.batch}", "epcjax_batch")]
+    rows += [(f"epcjax plain solve, loop of {args.loop}", "epcjax_loop"), (f"epcjax vmapped, batch {args.batch}", "epcjax_batch"),
+             (f"epcjax plain solve, loop of {args.loop}, `linear_solver=\"arrow\"`", "epcjax_loop_arrow"),
+             (f"epcjax vmapped, batch {args.batch}, `linear_solver=\"arrow\"`", "epcjax_batch_arrow")]
     lines = [
         f"Batch M0 against a CVODES loop ({args.rounds} rounds, each contender once per round; {mach['cpu']}, "
         f"{mach['cores']} cores (shared), load {mach['load_avg_1min']}, {mach['date']}). `python bench/batch_m0.py`", "",
@@ -175,6 +196,10 @@ def main(argv=None) -> dict:
         "| run | runs/s | error max / median | x CVODES 1e-6 |", "|---|---|---|---|",
         *[f"| {name} | {med[k]:.3g} | {le[k]['max']:.1e} / {le[k]['median']:.1e} | {ratio[k]:.2f} |"
           if k in le else f"| {name} | {med[k]:.3g} | (as the batch) | {ratio[k]:.2f} |" for name, k in rows], "",
+        f"The arrow inverse (`Rodas5P(linear_solver=\"arrow\")`, W^-1 block by block) against the default: "
+        f"{payload['arrow']['batch_speedup']:.2f}x the batch's runs/s, {payload['arrow']['loop_speedup']:.2f}x the plain "
+        f"solve's; the same step counts in every lane: {payload['arrow']['same_steps']}; largest scaled difference of "
+        f"the trajectories {payload['arrow']['max_scaled_diff']:.1e}.", "",
         f"The batch against the CVODES loop as accurate as it: "
         + (f"{ratio_matched:.2f}x ({matched})." if matched else "no CVODES loop timed is as accurate."), "",
         f"Where the batch's time goes: epcjax takes {p['epcjax_steps_mean']:.0f} steps per lane on average "

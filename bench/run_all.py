@@ -365,12 +365,17 @@ def _env_and_compile_targets(ep, ct, tp, bm=None) -> list[str]:
                              r["ratio_vs_cvodes"], 10.0))  # fmt: skip
     if bm:  # side by side, round-robin (bench/batch_m0.py); else the throughput run's row
         r = bm["ratio_vs_cvodes"]
-        acc = (f"; {bm['ratio_vs_matched_cvodes']:.2f}x the loop as accurate ({bm['matched_cvodes']})"
-               if bm.get("matched_cvodes") else "")  # fmt: skip
+        best = max((k for k in ("epcjax_batch", "epcjax_batch_arrow") if k in r), key=lambda k: r[k])
+        acc = ""
+        if bm.get("matched_cvodes"):  # median of the per-round ratios, from the rounds' walls
+            w, m = bm["walls"], bm["matched_cvodes"]
+            ratios = [(bm["batch"] / a) / (bm["loop"] / c) for a, c in zip(w[best], w[m])]
+            acc = f"; {sorted(ratios)[len(ratios) // 2]:.2f}x the loop as accurate ({m})"
+        how = ", `linear_solver=\"arrow\"`" if best.endswith("arrow") else ""
         rows.append((f"vmapped M0, {bm['batch']} lanes >= 10x a CVODES loop of solves",
                      f"CVODES loop at {bm['base'].split('@')[1]}: {bm['runs_per_s'][bm['base']]:.3g} runs/s",
-                     f"{bm['runs_per_s']['epcjax_batch']:.3g} runs/s (lane error {bm['lane_error']['epcjax_batch']['max']:.1e}"
-                     f"{acc})", r["epcjax_batch"], 10.0))  # fmt: skip
+                     f"{bm['runs_per_s'][best]:.3g} runs/s{how} (default {bm['runs_per_s']['epcjax_batch']:.3g}; lane error "
+                     f"{bm['lane_error'][best]['max']:.1e}{acc})", r[best], 10.0))  # fmt: skip
     elif tp and "m0" in tp.get("models", {}):
         e = tp["models"]["m0"]
         best = max((r for x in e["epcjax"].values() for r in x["rows"] if r["batch"] == 256),

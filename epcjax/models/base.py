@@ -21,6 +21,35 @@ from ..params import Params
 from ..smoothing import Smoothing
 
 
+def _arrow_blocks(pattern: np.ndarray, border: tuple[int, ...]) -> np.ndarray:
+    """The ``(k, b)`` state indices of the blocks that ``pattern`` falls apart into without the
+    ``border`` states (connected components, ascending); ValueError unless they are all of one
+    size b <= 3 (the closed-form block inverses of `epcjax.solvers` ``linear_solver="arrow"``)."""
+    n = pattern.shape[0]
+    if any(not 0 <= b < n for b in border) or len(set(border)) != len(border):
+        raise ValueError(f"Sparsity: border must be distinct state indices in 0..{n - 1}, got {border}")
+    inner = [i for i in range(n) if i not in border]
+    coupled = pattern | pattern.T
+    seen, blocks = set(), []
+    for i in inner:
+        if i in seen:
+            continue
+        comp, todo = [], [i]
+        while todo:
+            j = todo.pop()
+            if j in seen:
+                continue
+            seen.add(j)
+            comp.append(j)
+            todo += [m for m in inner if coupled[j, m] and m not in seen]
+        blocks.append(sorted(comp))
+    sizes = {len(b) for b in blocks}
+    if len(sizes) != 1 or max(sizes) > 3:
+        raise ValueError(f"Sparsity: without the border {border} the pattern falls apart into blocks of sizes "
+                         f"{sorted(len(b) for b in blocks)}; an arrow structure needs equal blocks of at most 3 states")
+    return np.asarray(blocks, dtype=int)
+
+
 class Sparsity:
     """A known sparsity pattern of df/dy and a column colouring of it: columns of one colour
     touch disjoint rows, so one perturbed evaluation gives all their columns (Curtis-Powell-Reid).
@@ -28,13 +57,18 @@ class Sparsity:
     Attributes:
         pattern: (n, n) bool, ``pattern[r, j]``: row r depends on y_j.
         color: (n,) int, the colour of each column.
+        border: optional indices of the states that couple the others (M0: the chamber and the
+            piston): without them the pattern falls apart into equal blocks of at most 3 states
+            (M0: the four valves), an arrow matrix whose inverse the Rosenbrock solvers can form
+            block by block (``linear_solver="arrow"``); sorted, a tuple.
+        blocks: (k, b) int, those blocks' state indices (None without a border).
 
     Hashable by value, so it can sit in a static field (e.g. of a solver).
     """
 
-    __slots__ = ("pattern", "color")
+    __slots__ = ("pattern", "color", "border", "blocks")
 
-    def __init__(self, pattern, color):
+    def __init__(self, pattern, color, border=None):
         pattern = np.array(pattern, dtype=bool)
         color = np.array(color, dtype=int)
         n = pattern.shape[0]
@@ -46,13 +80,17 @@ class Sparsity:
         pattern.setflags(write=False)
         color.setflags(write=False)
         self.pattern, self.color = pattern, color
+        self.border, self.blocks = None, None
+        if border is not None:
+            self.border = tuple(sorted(int(b) for b in border))
+            self.blocks = _arrow_blocks(pattern, self.border)
 
     @property
     def n_colors(self) -> int:
         return int(self.color.max()) + 1
 
     def _key(self):
-        return (self.pattern.shape, self.pattern.tobytes(), self.color.tobytes())
+        return (self.pattern.shape, self.pattern.tobytes(), self.color.tobytes(), self.border)
 
     def __hash__(self):
         return hash(self._key())
@@ -72,7 +110,9 @@ class Sparsity:
         P = np.zeros((n + n_extra, n + n_extra), dtype=bool)
         P[:n, :n] = self.pattern
         P[n:, :n] = self.pattern[like]
-        return Sparsity(P, np.concatenate([self.color, np.zeros(n_extra, dtype=int)]))
+        # the appended states join the border (their rows read the blocks' states)
+        border = None if self.border is None else (*self.border, *range(n, n + n_extra))
+        return Sparsity(P, np.concatenate([self.color, np.zeros(n_extra, dtype=int)]), border)
 
     @classmethod
     def dense(cls, n: int) -> "Sparsity":

@@ -105,7 +105,7 @@ def _m0_sparsity() -> Sparsity:
         color[3 * k + 1] = 1
         color[3 * k + 2] = 2 + k
     color[X], color[M], color[PCH], color[V] = 0, 1, 6, 7
-    return Sparsity(P, color)
+    return Sparsity(P, color, border=(M, PCH, V, X))  # the valves are the arrow's blocks
 
 
 _M0_SPARSITY = _m0_sparsity()

@@ -171,6 +171,60 @@ def fd_jacobian(f, t, z, sparsity: Sparsity | None = None):
     return F[0], jnp.where(jnp.asarray(sparsity.pattern), J, 0.0)
 
 
+def _small_inverse(M):
+    """Inverses of a stack ``(..., b, b)`` of b <= 3 matrices in closed form (adjugate over the
+    determinant): elementwise arithmetic that vectorises over lanes, where LAPACK's batched
+    inverse runs one small factorisation per matrix."""
+    b = M.shape[-1]
+    if b == 1:
+        return 1.0 / M
+    if b == 2:
+        a, c, d, e = M[..., 0, 0], M[..., 0, 1], M[..., 1, 0], M[..., 1, 1]
+        adj = jnp.stack([jnp.stack([e, -c], -1), jnp.stack([-d, a], -1)], -2)
+        return adj / (a * e - c * d)[..., None, None]
+    (a, c, d), (e, f, g), (k, m, q) = ((M[..., i, 0], M[..., i, 1], M[..., i, 2]) for i in range(3))
+    c00, c01, c02 = f * q - g * m, -(e * q - g * k), e * m - f * k  # cofactors of the first row
+    det = a * c00 + c * c01 + d * c02
+    adj = jnp.stack([jnp.stack([c00, -(c * q - d * m), c * g - d * f], -1),
+                     jnp.stack([c01, a * q - d * k, -(a * g - d * e)], -1),
+                     jnp.stack([c02, -(a * m - c * k), a * f - c * e], -1)], -2)  # fmt: skip
+    return adj / det[..., None, None]
+
+
+def arrow_inverse(W, blocks: np.ndarray, border: np.ndarray):
+    """W^-1 of an arrow matrix: ``blocks`` (k, b) index groups with no coupling between groups,
+    coupled only through the ``border`` states, by the Schur complement on the border:
+
+        S = E - sum_k C_k D_k^-1 B_k,   W^-1 = [[D^-1 + Y S^-1 C D^-1, -Y S^-1], [-S^-1 C D^-1, S^-1]]
+
+    with D_k the diagonal blocks, B_k / C_k their border columns / rows, E the border block and
+    Y_k = D_k^-1 B_k. The blocks are inverted in closed form (`_small_inverse`), S by LAPACK (with
+    pivoting). Why by hand: no library forms a structured inverse inside a jitted, vmapped step;
+    on M0 at 256 lanes it saves ~6 of the ~10 us per lane that ``jnp.linalg.inv``'s 16x16 takes
+    (LAPACK: one small factorisation per lane), 1.28x the batch's runs/s (bench/batch_m0.py).
+    The result is the full (n, n) inverse, so the stage solves stay one matvec each."""
+    n = W.shape[-1]
+    k, b = blocks.shape
+    D = W[blocks[:, :, None], blocks[:, None, :]]  # (k, b, b)
+    B = W[blocks[:, :, None], border[None, None, :]]  # (k, b, m)
+    C = W[border[None, :, None], blocks[:, None, :]]  # (k, m, b)
+    E = W[border[:, None], border[None, :]]  # (m, m)
+    Di = _small_inverse(D)
+    Y = Di @ B  # (k, b, m)
+    Si = jnp.linalg.inv(E - jnp.einsum("kij,kjl->il", C, Y))
+    CD = C @ Di  # (k, m, b): C_k D_k^-1
+    YS = Y @ Si  # (k, b, m)
+    inner = blocks.reshape(-1)
+    out = jnp.zeros((n, n), W.dtype)
+    # block rows i, block columns l of the inner part: delta_il D_i^-1 + YS_i CD_l
+    TL = jnp.einsum("iam,lmc->ialc", YS, CD).reshape(k * b, k * b)
+    TL = TL + (jnp.eye(k, dtype=W.dtype)[:, None, :, None] * Di[:, :, None, :]).reshape(k * b, k * b)
+    out = out.at[inner[:, None], inner[None, :]].set(TL)
+    out = out.at[inner[:, None], border[None, :]].set(-YS.reshape(k * b, -1))
+    out = out.at[border[:, None], inner[None, :]].set(-jnp.einsum("am,lmc->alc", Si, CD).reshape(-1, k * b))
+    return out.at[border[:, None], border[None, :]].set(Si)
+
+
 def combine(coefs: np.ndarray, Ks: list, like):
     """sum_j coefs[j] Ks[j] with the coefficients as Python constants (zeros skipped), so that
     the stage sums fuse with the vector field into one XLA kernel per stage."""
@@ -216,7 +270,9 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
             or ``None`` (dense: 1 + n evaluations). The fused loop uses the model's own
             (`PlantModel.jacobian_sparsity`) when this is ``None``.
         linear_solver: ``"auto"`` (an explicit inverse up to `INV_MAX_N` states, one matvec per
-            stage; an LU factorisation above), ``"inverse"`` or ``"lu"``.
+            stage; an LU factorisation above), ``"inverse"``, ``"lu"`` or ``"arrow"`` (W^-1 formed
+            block by block, `arrow_inverse`, where the sparsity declares an arrow structure, as
+            M0's does: the same inverse, 1.28x an M0 batch of 256 lanes; a single solve ~1.05x).
         autonomous: the vector field does not depend on t within a step (skip df/dt); true of
             the plants under a piecewise-constant input whose switching instants the step-size
             controller lands on (epcjax sets it there).
@@ -325,7 +381,15 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
             ft = jax.lax.stop_gradient(ft)
             f0 = f(t, z)
         W = jnp.eye(n, dtype=dtype) / (h * tab.gamma) - J
-        if self.linear_solver == "inverse" or (self.linear_solver == "auto" and n <= INV_MAX_N):
+        if self.linear_solver == "arrow":
+            if sparsity is None or sparsity.border is None:
+                raise ValueError(f"{type(self).__name__}(linear_solver='arrow') needs a Sparsity with a border "
+                                 f"(an arrow structure, as M0 declares), got {sparsity!r}")  # fmt: skip
+            Wi = arrow_inverse(W, sparsity.blocks, np.asarray(sparsity.border))
+
+            def solve(r):
+                return Wi @ r
+        elif self.linear_solver == "inverse" or (self.linear_solver == "auto" and n <= INV_MAX_N):
             Wi = jnp.linalg.inv(W)
 
             def solve(r):
@@ -402,6 +466,6 @@ class ROS34PW2(AbstractRosenbrock):
 
 
 INV_MAX_N = 24  # up to this size the stage solves use W^-1 (a matvec each), above an LU
-LINEAR_SOLVERS = ("auto", "inverse", "lu")
+LINEAR_SOLVERS = ("auto", "inverse", "lu", "arrow")
 ROSENBROCK_METHODS: dict[str, type[AbstractRosenbrock]] = {"rodas5p": Rodas5P, "rodas4": Rodas4, "ros34pw2": ROS34PW2}
 TABLEAUS = {name: cls.tableau for name, cls in ROSENBROCK_METHODS.items()}

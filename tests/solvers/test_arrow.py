@@ -1,0 +1,91 @@
+"""The arrow inverse of the Rosenbrock solvers (``linear_solver="arrow"``): W^-1 formed block by
+block where the Jacobian's sparsity declares an arrow structure (M0: four valve blocks coupled
+through the chamber and the piston)."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import epcjax
+from epcjax.models.base import Sparsity
+from epcjax.solvers._rosenbrock import _small_inverse, arrow_inverse
+
+M0_SPARSITY = epcjax.make_model("m0").jacobian_sparsity()
+
+
+def _arrow_matrix(sp: Sparsity, seed: int, diag: float, lanes: int = 8):
+    """Random matrices with ``sp``'s pattern plus a diagonal shift (W = I / (h gamma) - J)."""
+    P = sp.pattern | np.eye(sp.pattern.shape[0], dtype=bool)
+    rng = np.random.default_rng(seed)
+    return rng.normal(size=(lanes, *P.shape)) * P + diag * np.eye(P.shape[0])
+
+
+@functools.cache
+def _arrow_fn(metered: bool):
+    """(sparsity, jitted vmapped `arrow_inverse`), compiled once per pattern."""
+    sp = M0_SPARSITY.with_rows_like(13, 4) if metered else M0_SPARSITY
+    return sp, jax.jit(jax.vmap(lambda w: arrow_inverse(w, sp.blocks, np.asarray(sp.border))))
+
+
+@settings(max_examples=20)
+@given(seed=st.integers(0, 2**31 - 1), diag=st.floats(0.5, 1e4), metered=st.booleans())
+def test_arrow_inverse_is_the_inverse(seed, diag, metered):
+    """Against LAPACK's dense inverse (numpy), on M0's pattern and on the metered one (20 states:
+    the four meters join the border), for diagonal shifts from below the entries' scale (no
+    dominance) to a stiff step's. Caught: a block's Schur term with the wrong sign or block order
+    (errors of order 1), the bottom-left block without S^-1."""
+    sp, fn = _arrow_fn(metered)
+    W = _arrow_matrix(sp, seed, diag)
+    got = np.asarray(fn(jnp.asarray(W)))
+    ref = np.linalg.inv(W)
+    cond = np.linalg.cond(W)
+    for g, r, c in zip(got, ref, cond):
+        assert np.max(np.abs(g - r)) <= 1e-13 * c * np.max(np.abs(r)), (np.max(np.abs(g - r)), c)
+
+
+def test_small_inverses_in_closed_form():
+    rng = np.random.default_rng(1)
+    for b in (1, 2, 3):
+        M = rng.normal(size=(50, b, b)) + 2.0 * np.eye(b)
+        np.testing.assert_allclose(np.asarray(_small_inverse(jnp.asarray(M))), np.linalg.inv(M), rtol=1e-10, atol=1e-12)
+
+
+def test_m0_declares_its_valves_as_the_blocks():
+    assert M0_SPARSITY.border == (12, 13, 14, 15)
+    np.testing.assert_array_equal(M0_SPARSITY.blocks, np.arange(12).reshape(4, 3))
+
+
+def test_a_border_that_leaves_no_arrow_is_refused():
+    with pytest.raises(ValueError, match=r"blocks of sizes \[13\]"):
+        Sparsity(M0_SPARSITY.pattern, M0_SPARSITY.color, border=(14, 15, 0))
+    with pytest.raises(ValueError, match=r"border must be distinct state indices in 0..15, got \(12, 16\)"):
+        Sparsity(M0_SPARSITY.pattern, M0_SPARSITY.color, border=(12, 16))
+    # the border is part of the value: hash and equality see it
+    assert Sparsity(M0_SPARSITY.pattern, M0_SPARSITY.color) != M0_SPARSITY
+
+
+def test_arrow_solve_of_m0_matches_the_dense_inverse(models):
+    """M0 `clutching` over its first 50 ms at rtol 1e-9 with the arrow inverse and with the dense
+    one: the same trajectory to 1e-7 of each state's scale (the two differ by rounding only; the
+    step sequences may part where a rounding tips a step's acceptance). A model without an arrow
+    structure (M2) is refused with a message naming what is missing."""
+    m0 = models["m0"]
+
+    def run(linear_solver):
+        cfg = epcjax.SolverConfig(solver=epcjax.Rodas5P(linear_solver=linear_solver), rtol=1e-9, atol=1e-9)
+        return epcjax.simulate(m0, "clutching", t1=0.05, n_save=101, config=cfg)
+
+    a, b = run("arrow"), run("inverse")
+    scale = np.asarray(m0.state_scale)
+    assert np.max(np.abs(np.asarray(a.y) - np.asarray(b.y)) / scale) < 1e-7
+    assert abs(int(a.num_steps) - int(b.num_steps)) <= 0.02 * int(b.num_steps)
+    cfg = epcjax.SolverConfig(solver=epcjax.Rodas5P(linear_solver="arrow"))
+    with pytest.raises(ValueError, match="needs a Sparsity with a border"):
+        epcjax.simulate(models["m2"], "clutching", t1=0.01, n_save=11, config=cfg)
