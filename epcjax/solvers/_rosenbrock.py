@@ -389,6 +389,13 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
 
             def solve(r):
                 return Wi @ r
+        elif self.linear_solver == "auto" and n <= 3:
+            # closed form (adjugate): elementwise over vmapped lanes, where LAPACK runs one small
+            # factorisation per lane (M1/M2 and the split scheme's valve blocks, bench/split_scheme.py)
+            Wi = _small_inverse(W)
+
+            def solve(r):
+                return Wi @ r
         elif self.linear_solver == "inverse" or (self.linear_solver == "auto" and n <= INV_MAX_N):
             Wi = jnp.linalg.inv(W)
 
