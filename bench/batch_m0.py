@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import time
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -33,27 +32,19 @@ import _wp
 import epcjax
 import peers
 from _common import machine, write
-from throughput import lambdas
+from throughput import lambdas, member_solve
 
 LABEL = "epcjax rodas5p"
 
 
 def runners(tol: float, linear_solver: str = "auto"):
-    """(one, batch): the jitted plain solve of one parameter set and its vmap over a batch;
-    each returns (y on the output grid, result code, solver steps)."""
-    model = epcjax.make_model("m0")
-    setup = epcjax.get_scenario("clutching").setup("m0")
+    """(one, batch): the jitted plain solve of one parameter set and its vmap over a batch
+    (`throughput.member_solve`)."""
     cfg = _wp.config(LABEL, tol)
     if linear_solver != "auto":
         cfg = epcjax.SolverConfig(solver=epcjax.Rodas5P(linear_solver=linear_solver), root_finder=cfg.root_finder,
                                   rtol=tol, atol=tol)  # fmt: skip
-
-    def one(lam):
-        p = epcjax.params.replace(model.params, **dict(zip(peers.SENS_PARAMS, lam)))
-        m = eqx.tree_at(lambda mm: mm.params, model, p)
-        tr = epcjax.solve(m, setup.inputs, setup.y0, setup.t1, n_save=peers.N_SAVE, config=cfg, throw=False)
-        return tr.y, tr.result_code, tr.num_steps
-
+    one = member_solve("m0", cfg)
     return jax.jit(one), jax.jit(jax.vmap(one))
 
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import subprocess
 import sys
 import time
@@ -370,7 +371,7 @@ def _env_and_compile_targets(ep, ct, tp, bm=None) -> list[str]:
         if bm.get("matched_cvodes"):  # median of the per-round ratios, from the rounds' walls
             w, m = bm["walls"], bm["matched_cvodes"]
             ratios = [(bm["batch"] / a) / (bm["loop"] / c) for a, c in zip(w[best], w[m])]
-            acc = f"; {sorted(ratios)[len(ratios) // 2]:.2f}x the loop as accurate ({m})"
+            acc = f"; {statistics.median(ratios):.2f}x the loop as accurate ({m})"
         how = ", `linear_solver=\"arrow\"`" if best.endswith("arrow") else ""
         rows.append((f"vmapped M0, {bm['batch']} lanes >= 10x a CVODES loop of solves",
                      f"CVODES loop at {bm['base'].split('@')[1]}: {bm['runs_per_s'][bm['base']]:.3g} runs/s",

@@ -45,22 +45,23 @@ def lambdas(batch: int, seed: int = 0) -> np.ndarray:
     return nominal * (1.0 + 0.1 * rng.uniform(-1.0, 1.0, (batch, len(nominal))))
 
 
-def batched_runner(model_name: str, label: str, tol: float):
+def member_solve(model_name: str, cfg: epcjax.SolverConfig):
+    """``one(lam) -> (y on the output grid, result code, solver steps)``: the `clutching` run of
+    ``model_name`` with the `peers.SENS_PARAMS` set to ``lam`` (not jitted)."""
     model = epcjax.make_model(model_name)
     setup = epcjax.get_scenario("clutching").setup(model_name)
-    cfg = _wp.config(label, tol)
 
-    @jax.jit
-    def run(lams):
-        def one(lam):
-            p = epcjax.params.replace(model.params, **dict(zip(peers.SENS_PARAMS, lam)))
-            m = eqx.tree_at(lambda mm: mm.params, model, p)
-            tr = epcjax.solve(m, setup.inputs, setup.y0, setup.t1, n_save=peers.N_SAVE, config=cfg, throw=False)
-            return tr.y, tr.result_code, tr.num_steps
+    def one(lam):
+        p = epcjax.params.replace(model.params, **dict(zip(peers.SENS_PARAMS, lam)))
+        m = eqx.tree_at(lambda mm: mm.params, model, p)
+        tr = epcjax.solve(m, setup.inputs, setup.y0, setup.t1, n_save=peers.N_SAVE, config=cfg, throw=False)
+        return tr.y, tr.result_code, tr.num_steps
 
-        return jax.vmap(one)(lams)
+    return one
 
-    return run
+
+def batched_runner(model_name: str, label: str, tol: float):
+    return jax.jit(jax.vmap(member_solve(model_name, _wp.config(label, tol))))
 
 
 def epcjax_batch(model_name: str, label: str, tol: float, batch: int, budget: float) -> dict:

@@ -386,26 +386,17 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
                 raise ValueError(f"{type(self).__name__}(linear_solver='arrow') needs a Sparsity with a border "
                                  f"(an arrow structure, as M0 declares), got {sparsity!r}")  # fmt: skip
             Wi = arrow_inverse(W, sparsity.blocks, np.asarray(sparsity.border))
-
-            def solve(r):
-                return Wi @ r
         elif self.linear_solver == "auto" and n <= 3:
             # closed form (adjugate): elementwise over vmapped lanes, where LAPACK runs one small
-            # factorisation per lane (M1/M2 and the split scheme's valve blocks, bench/split_scheme.py)
+            # factorisation per lane (M1/M2 and the split scheme's valve blocks)
             Wi = _small_inverse(W)
-
-            def solve(r):
-                return Wi @ r
         elif self.linear_solver == "inverse" or (self.linear_solver == "auto" and n <= INV_MAX_N):
             Wi = jnp.linalg.inv(W)
-
-            def solve(r):
-                return Wi @ r
         else:
-            lu = jax.scipy.linalg.lu_factor(W)
+            Wi, lu = None, jax.scipy.linalg.lu_factor(W)
 
-            def solve(r):
-                return jax.scipy.linalg.lu_solve(lu, r)
+        def solve(r):  # a matvec with W^-1 where it was formed, else the LU's triangular solves
+            return Wi @ r if Wi is not None else jax.scipy.linalg.lu_solve(lu, r)
 
         k0 = solve(f0 + (float(tab.d[0]) * h) * ft)
         if rolled:
