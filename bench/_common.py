@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import platform
 import statistics
@@ -48,6 +47,8 @@ def write(name: str, payload: dict, table: str) -> None:
         table = table.rstrip("\n") + f"\n\n1-min load average at the end: {payload['load_avg_1min_end']:.1f}.\n"
     except OSError:
         pass
-    (RESULTS / f"{name}.json").write_text(json.dumps(payload, indent=2) + "\n")
+    from epcjax.io import dumps  # strict JSON (no NaN); imported here: the peers import this module without epcjax
+
+    (RESULTS / f"{name}.json").write_text(dumps(payload) + "\n")
     (RESULTS / f"{name}.md").write_text(table)
     print(table)

@@ -15,7 +15,6 @@ actuations. Writes ``actuations.json`` and
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
@@ -27,6 +26,7 @@ import numpy as np
 import epcjax  # noqa: F401  (float64)
 from _common import machine
 from epcjax.control.indices import actuation_events
+from epcjax.io import dumps
 
 TS = 5e-3
 
@@ -102,7 +102,7 @@ def main(argv=None) -> int:
     lines_machine = f"{res['machine']['cpu']}, {res['machine']['cores']} cores, {res['machine']['date']}; {res['wall_s']:.0f} s"
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "actuations.json").write_text(json.dumps(res, indent=1))
+    (out / "actuations.json").write_text(dumps(res, indent=1))
     lines = [f"# SMC3's actuations on M0 by phase (hold = reference constant, piston within {args.band * 1e3:g} mm)", "",
              "| test | total | per valve (sl, bl, se, be) | ramps | holds (by x_ref [mm]) | other |", "|---|---|---|---|---|---|"]  # fmt: skip
     for test, ph in res["phases"].items():

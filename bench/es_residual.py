@@ -34,6 +34,7 @@ import optax
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import epcjax  # noqa: E402,F401  (float64)
+from epcjax.io import dumps  # noqa: E402
 from envs.gym_env import build  # noqa: E402
 from training import evaluate  # noqa: E402
 from training import residual as R  # noqa: E402
@@ -102,7 +103,7 @@ def main(argv=None) -> int:
                 privileged="true state (SMC part)", generations=args.generations, population=args.population,
                 episodes=args.episodes, sigma=args.sigma, lr=args.lr, seed=args.seed, best_generation=best_gen)  # fmt: skip
     save(eqx.combine(best_tp, static).mlp, out / "best", dict(meta, best_return=best))
-    (out / "es.json").write_text(json.dumps(dict(meta=meta, base_return=base, best_return=best, log=log), indent=1))
+    (out / "es.json").write_text(dumps(dict(meta=meta, base_return=base, best_return=best, log=log), indent=1))
     print(f"best eval return {best:.2f} (generation {best_gen}; SMC3 {base:.2f}); evaluating on M0", flush=True)
     subprocess.run([sys.executable, "-m", "epcjax.cli", "evaluate", str(out / "best"), "--model", "m0", "--no-progress"], check=True)
     return 0

@@ -33,22 +33,35 @@ def write_columns(stem: str | Path, cols: Mapping[str, np.ndarray]) -> list[Path
     return [npz, csv]
 
 
-def _jsonable(obj):
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
+def json_ready(obj):
+    """``obj`` as strict JSON data (RFC 8259 has no NaN or Infinity): numpy and JAX scalars and
+    arrays as Python numbers and lists, mapping keys as ``str``, and every non-finite float (an
+    index that is undefined, a score not computed yet) as None. Other objects are left as they
+    are (``json.dumps``' ``default`` decides)."""
+    if isinstance(obj, Mapping):
+        return {str(k): json_ready(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, (np.floating, np.integer)):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if hasattr(obj, "item") and getattr(obj, "shape", None) == ():
-        return obj.item()
+        return [json_ready(v) for v in obj]
+    if isinstance(obj, np.ndarray) or (hasattr(obj, "item") and getattr(obj, "shape", None) is not None):
+        obj = np.asarray(obj)
+        return json_ready(obj.tolist()) if obj.ndim else json_ready(obj.item())
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if np.isfinite(obj) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
     return obj
 
 
+def dumps(obj, indent: int | None = 2, default=None) -> str:
+    """Strict JSON text of ``obj`` (`json_ready`); ``default`` as `json.dumps`'."""
+    return json.dumps(json_ready(obj), indent=indent, default=default, allow_nan=False)
+
+
 def write_json(path: str | Path, obj) -> Path:
+    """Write ``obj`` to ``path`` as strict JSON (`dumps`), creating the folder."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(_jsonable(obj), indent=2) + "\n")
+    path.write_text(dumps(obj) + "\n")
     return path

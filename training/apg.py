@@ -30,7 +30,6 @@ M0's ``"flow"`` env (the dynamic decomposition with the measured valve character
 from __future__ import annotations
 
 import functools
-import json
 import time
 from pathlib import Path
 
@@ -41,6 +40,8 @@ import numpy as np
 import optax
 
 from envs.rewards import BAND, BAND_SETTLE, band_excess  # the env's band (BAND, BAND_SETTLE re-exported)
+
+from epcjax.io import dumps
 
 from .common import check_int, check_real, jsonable, write_csv
 from .configs import env_config  # re-exported: the default env keywords, `training.apg.env_config`
@@ -240,7 +241,7 @@ def train_apg(model: str = "m2", out_dir=None, iterations: int = 200, batch: int
               "meta": meta, "initial_return": evals[0], "final_return": evals[-1], "best_return": best,
               "skipped_updates": skipped}  # fmt: skip
     if out is not None:
-        (out / "train.json").write_text(json.dumps({k: v for k, v in result.items() if "policy" not in k}, indent=2,
+        (out / "train.json").write_text(dumps({k: v for k, v in result.items() if "policy" not in k}, indent=2,
                                                    default=str))  # fmt: skip
     return result
 

@@ -18,13 +18,14 @@ test with all policies.
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from pathlib import Path
 
 import jax
 import numpy as np
+
+from epcjax.io import dumps
 
 from .common import json_default
 from .evaluate import ObsPolicy, evaluate_tests, summarize
@@ -228,7 +229,7 @@ def write(results: dict, logs: dict, out_dir, plot_policies: tuple[str, ...] = (
     (created); returns the paths written."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "policies.json").write_text(json.dumps(results, indent=2, default=json_default))
+    (out / "policies.json").write_text(dumps(results, indent=2, default=json_default))
     md = table_markdown(results)
     if results.get("paired"):
         md += "\n" + paired_markdown(results["paired"])
@@ -309,7 +310,8 @@ def spec_met(member: dict) -> dict[str, bool]:
 
 
 def paired_markdown(pair: dict, baseline: str = "SMC3") -> str:
-    """The `paired` results as one table per setting."""
+    """The `paired` results as one table per setting (a value that is None, as strict JSON writes
+    NaN, shows as nan)."""
     lines = []
     for sname, rows in pair.items():
         lines += [f"### Paired against {baseline}: M0, {sname}", "",
@@ -322,9 +324,10 @@ def paired_markdown(pair: dict, baseline: str = "SMC3") -> str:
             else:
                 tgt = "met" if r["target"]["all"] else "not met (" + ", ".join(k for k, v in r["target"].items()
                                                                               if k != "all" and not v) + ")"  # fmt: skip
-            lines.append(f"| {name} | {r['all_spec_plants']} of {r['members']} | {r['chi_mean_nan0']:.3f} | "
-                         f"{r['chi_diff_mean']:+.3f} ± {r['chi_diff_se']:.3f} ({r['n']}) | {r['actuations_ratio']:.2f} | "
-                         f"{r['air_ratio']:.2f} | {failed} | {tgt} |")  # fmt: skip
+            v = {k: _num(r[k]) for k in ("chi_mean_nan0", "chi_diff_mean", "chi_diff_se", "actuations_ratio", "air_ratio")}
+            lines.append(f"| {name} | {r['all_spec_plants']} of {r['members']} | {v['chi_mean_nan0']:.3f} | "
+                         f"{v['chi_diff_mean']:+.3f} ± {v['chi_diff_se']:.3f} ({r['n']}) | {v['actuations_ratio']:.2f} | "
+                         f"{v['air_ratio']:.2f} | {failed} | {tgt} |")  # fmt: skip
         lines.append("")
     return "\n".join(lines)
 

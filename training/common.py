@@ -38,20 +38,6 @@ def jsonable(kw: dict) -> dict:
     return {k: (v if isinstance(v, (int, float, str, bool, type(None))) else repr(v)) for k, v in kw.items()}
 
 
-def finite_json(obj):
-    """``obj`` (nested dicts, lists, tuples, numbers) with every non-finite float as None: strict
-    JSON, which has no NaN (a validation score not computed yet, an undefined index)."""
-    if isinstance(obj, np.ndarray):
-        obj = obj.tolist()
-    if isinstance(obj, dict):
-        return {k: finite_json(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [finite_json(v) for v in obj]
-    if isinstance(obj, (float, np.floating)):
-        return float(obj) if np.isfinite(obj) else None
-    return obj
-
-
 def json_default(o):
     """``default=`` of `json.dumps`: numpy scalars as Python numbers, arrays as lists, anything
     else as ``str``."""

@@ -20,6 +20,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from epcjax.io import dumps
+
 from .common import json_default
 
 ACTIVATIONS = {"tanh": jnp.tanh, "relu": jax.nn.relu, "swish": jax.nn.swish, "elu": jax.nn.elu}
@@ -145,7 +147,7 @@ def save(policy: MLPPolicy, path, meta: dict[str, Any]) -> Path:
     m = dict(meta)
     m["policy"] = {"n_layers": len(policy.weights), "activation": policy.activation, "squash": policy.squash,
                    "low": list(policy.low), "high": list(policy.high)}  # fmt: skip
-    (d / "policy.json").write_text(json.dumps(m, indent=2, default=json_default))
+    (d / "policy.json").write_text(dumps(m, indent=2, default=json_default))
     return d
 
 

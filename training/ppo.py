@@ -18,7 +18,6 @@ The default env keywords per model are `training.configs.train_config` (re-expor
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 from typing import Any, Callable, NamedTuple
@@ -26,6 +25,8 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from epcjax.io import dumps
 
 from .common import check_int, jsonable, write_csv
 from .configs import train_config  # re-exported: the default env keywords, `training.ppo.train_config`
@@ -128,7 +129,7 @@ def train_ppo(env_id: str = "epcjax/ClutchM1-v0", out_dir=None, total_timesteps:
     result = {"policy": policy, "log": log, "wall_s": wall, "compile_s": compile_s, "meta": meta,
               "final_return": log[-1]["eval_return_mean"], "best_return": best}  # fmt: skip
     if out is not None:
-        (out / "train.json").write_text(json.dumps({k: v for k, v in result.items() if k != "policy"}, indent=2,
+        (out / "train.json").write_text(dumps({k: v for k, v in result.items() if k != "policy"}, indent=2,
                                                    default=str))  # fmt: skip
     return result
 

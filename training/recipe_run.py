@@ -33,8 +33,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import check_int, finite_json, json_default, jsonable, write_csv
+from epcjax.io import dumps
+
+from .common import check_int, json_default, jsonable, write_csv
 from .recipe import Recipe, Stage, stage_env_kwargs
+
+LOG_FLOATS = ("val_score", "val_spec_met")  # a log row's fields that are NaN at a chunk without validation
 
 VALIDATION_SEED = 80_000  # validation plants: split(PRNGKey(80000), plants); the benchmark holds out 90000
 _STATE_VERSION = 1
@@ -118,7 +122,7 @@ def save_state(seed_dir: Path, ts, progress: dict) -> None:
     eqx.tree_serialise_leaves(buf, ts)
     _write_atomic(seed_dir / name, buf.getvalue())
     progress["state_file"] = name
-    _write_atomic(seed_dir / "progress.json", json.dumps(progress, indent=1, default=json_default).encode())
+    _write_atomic(seed_dir / "progress.json", dumps(progress, indent=1, default=json_default).encode())
     for old in seed_dir.glob("state-*.eqx"):
         if old.name != name:
             old.unlink()
@@ -135,6 +139,8 @@ def load_progress(seed_dir: Path) -> dict | None:
         raise CheckpointError(f"corrupt training state {str(p)!r}: {err}; delete {str(seed_dir)!r} to start this seed again") from None
     if not isinstance(prog, dict) or prog.get("version") != _STATE_VERSION:
         raise CheckpointError(f"{str(p)!r} is not a recipe training state of version {_STATE_VERSION}")
+    for row in prog.get("log", []):  # strict JSON wrote a validation not run at that chunk as null
+        row.update({k: float("nan") for k in LOG_FLOATS if row.get(k) is None})
     return prog
 
 
@@ -200,7 +206,7 @@ def run_recipe(recipe: Recipe, out_dir, seeds=None, progress: bool = True) -> di
     out = Path(out_dir)
     check_out(out, recipe)
     out.mkdir(parents=True, exist_ok=True)
-    _write_atomic(out / "recipe.json", json.dumps(recipe.as_dict(), indent=1).encode())
+    _write_atomic(out / "recipe.json", dumps(recipe.as_dict(), indent=1).encode())
     seeds = list(recipe.seeds if seeds is None else seeds)
     for s in seeds:
         check_int("seed", s, 0)
@@ -210,8 +216,8 @@ def run_recipe(recipe: Recipe, out_dir, seeds=None, progress: bool = True) -> di
         summary = {int(k): v for k, v in json.loads(sfile.read_text()).items()}
     for s in seeds:
         summary[s] = train_seed(recipe, out / f"seed-{s}", s, progress=progress)
-        _write_atomic(sfile, json.dumps(finite_json({str(k): v for k, v in sorted(summary.items())}), indent=1,
-                                        default=json_default, allow_nan=False).encode())  # fmt: skip
+        _write_atomic(sfile, dumps({str(k): v for k, v in sorted(summary.items())}, indent=1,
+                                   default=json_default).encode())  # fmt: skip
     learning_curves_png(out, out / "learning_curves.png", f"{recipe.name}: every seed")
     return summary
 
@@ -291,7 +297,7 @@ def train_seed(recipe: Recipe, seed_dir: Path, seed: int, progress: bool = True)
     summary = {"best": prog["best"], "stage_wall_s": prog["stage_wall_s"], "env_steps": total,
                "last_validation": next((r for r in reversed(prog["log"]) if math.isfinite(r["val_score"])), None)}  # fmt: skip
     prog.update(done=True, summary=summary)
-    _write_atomic(seed_dir / "progress.json", json.dumps(prog, indent=1, default=json_default).encode())
+    _write_atomic(seed_dir / "progress.json", dumps(prog, indent=1, default=json_default).encode())
     return summary
 
 

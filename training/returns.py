@@ -14,11 +14,12 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 from pathlib import Path
 
 import jax
 import numpy as np
+
+from epcjax.io import dumps
 
 RUNS = {"PPO (seed 0)": "bench/results/rl/ppo-m1", "PPO (seed 1)": "bench/results/rl/ppo-m1-seed1",
         "APG on M1": "bench/results/rl/apg-m1", "APG on M1 (h=10)": "bench/results/rl/apg-m1-h10", "APG on M2": "bench/results/rl/apg-m2"}  # fmt: skip
@@ -67,7 +68,7 @@ def main(argv=None) -> int:
         print(name, row, flush=True)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "returns.json").write_text(json.dumps(res, indent=2))
+    (out / "returns.json").write_text(dumps(res, indent=2))
     lines = ["# Returns on the M1 training env (300 x 5 ms, random reference family)", "",
              f"`python -m training.returns`: mean ± std over {args.episodes} held-out episodes; SMC3 through the "
              "same `flow` action (full-state feedback).", "",

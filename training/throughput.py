@@ -10,13 +10,14 @@ random reference family, auto-reset inside the scan. The machine is shared: medi
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import time
 from pathlib import Path
 
 import numpy as np
+
+from epcjax.io import dumps
 
 # (label, model, env keywords or "train" (`training.configs.train_config`), batch sizes, scan length)
 SETTINGS = [
@@ -190,7 +191,7 @@ def main(argv=None) -> int:
 def _write(results: dict, out: Path) -> None:
     """Write ``throughput.json`` and ``throughput.md`` of ``results`` to ``out`` (created)."""
     out.mkdir(parents=True, exist_ok=True)
-    (out / "throughput.json").write_text(json.dumps(results, indent=2))
+    (out / "throughput.json").write_text(dumps(results, indent=2))
     lines = ["# Env steps per second (5 ms control intervals)", "",
              f"Machine: {results['machine']['platform']}, JAX {results['machine']['jax']} "
              f"({results['machine']['backend']}, {results['machine']['cpu_count']} CPU cores); "

@@ -101,6 +101,8 @@ def runs(tmp_path_factory):
 
 
 def test_a_run_killed_at_a_stage_boundary_resumes_to_the_uninterrupted_result(runs):
+    import training.recipe_run as R
+
     recipe, full, killed, at_kill = runs
     # progress still at the stage boundary: the resume restores stage a's end state, hands it over
     assert (at_kill["stage"], at_kill["chunk"], at_kill["done"], at_kill["state_file"]) == (1, 0, False, "state-1-0.eqx")
@@ -111,21 +113,26 @@ def test_a_run_killed_at_a_stage_boundary_resumes_to_the_uninterrupted_result(ru
         for k in a:
             np.testing.assert_array_equal(a[k], b[k], err_msg=f"{sub}/{k}")
     strip = lambda rows: [{k: v for k, v in r.items() if k not in ("chunk_s", "val_s")} for r in rows]  # noqa: E731
-    log_full = json.loads((full / "seed-0" / "progress.json").read_text())["log"]
-    log_killed = json.loads((killed / "seed-0" / "progress.json").read_text())["log"]
+
+    def strict(path):  # every JSON file of the run is strict JSON (no NaN, no Infinity)
+        def no_nan(c):
+            raise AssertionError(f"{path} is not strict JSON: {c}")
+
+        return json.loads(path.read_text(), parse_constant=no_nan)
+
+    log_full = strict(full / "seed-0" / "progress.json")["log"]
+    log_killed = strict(killed / "seed-0" / "progress.json")["log"]
     assert strip(log_full) == strip(log_killed)
     assert [(r["stage"], r["env_steps"]) for r in log_full] == [("a", 64), ("a", 128), ("b", 160)]
     # validated at each stage's end only (validate_every = 0), and best/ is the better of the two
     val = [r["val_score"] for r in log_full]
-    assert np.isnan(val[0]) and np.isfinite(val[1]) and np.isfinite(val[2])
-    best = json.loads((full / "seed-0" / "best" / "policy.json").read_text())
+    assert val[0] is None and np.isfinite(val[1]) and np.isfinite(val[2])  # null: not validated at that chunk
+    assert np.isnan(R.load_progress(full / "seed-0")["log"][0]["val_score"])  # NaN again for the resume
+    best = strict(full / "seed-0" / "best" / "policy.json")
     assert best["validation"]["score"] == max(val[1], val[2])
     assert (full / "seed-0" / "learning_curve.png").stat().st_size > 0
     assert (full / "learning_curves.png").stat().st_size > 0
-    def no_nan(c):
-        raise AssertionError(f"summary.json is not strict JSON: {c}")
-
-    summary = json.loads((full / "summary.json").read_text(), parse_constant=no_nan)
+    summary = strict(full / "summary.json")
     assert summary["0"]["best"]["score"] == best["validation"]["score"]
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 from epcjax.cli import existing_dir, int_at_least, nonnegative_float, unit_fraction
+from epcjax.io import dumps
 
 
 def register(sub) -> None:
@@ -42,7 +43,6 @@ def load_checkpoint(path: str):
 
 def run(args: argparse.Namespace) -> int:
     """Check the checkpoint, the env settings and the output folder, then evaluate into a staged folder."""
-    import json
     from pathlib import Path
 
     import jax
@@ -80,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
     res = {"settings": {"eval": {"randomize": args.randomize, "noise": args.noise, "members": args.seeds}},
            "policies": {name: {"eval": {"summary": summarize(ev["members"]), "wall_s": ev["wall_s"]}}}}  # fmt: skip
     with staged_output(out) as stage:
-        (stage / "eval.json").write_text(json.dumps(res, indent=2, default=json_default))
+        (stage / "eval.json").write_text(dumps(res, indent=2, default=json_default))
         (stage / "eval.md").write_text(table_markdown(res))
         pngs = [out / p.relative_to(stage) for p in plots({name: ev["logs"]}, stage)]
     s = res["policies"][name]["eval"]["summary"]
