@@ -107,11 +107,12 @@ def accuracy(n_steps: int, seeds: list[int], cvodes_tols: list[float], env_tols:
 
 
 def parts(n: int, seed: int, rounds: int = 5) -> dict:
-    """Where a make_vec step's time goes at batch ``n``: the whole vector step against the split
-    interval alone (vmapped over the same states, duties and per-lane plant parameters, as the env
-    runs it; and with one plant shared by every lane, the cost of the per-lane parameters), and the
-    solver steps per lane of the valve and chamber blocks (the vmapped loops run until their
-    slowest lane is done)."""
+    """Where a make_vec step's time goes at batch ``n``: the whole vector step (the split scheme on
+    its work queues, the env's default) against the split interval alone (vmapped over the same
+    states, duties and per-lane plant parameters, as the env runs it) on the work queues and with
+    the vmapped loops (``queue=None``, each loop running until its slowest lane is done), the
+    latter also with one plant shared by every lane (the cost of the per-lane parameters); and
+    the solver steps per lane of the valve and chamber blocks (the same on both paths)."""
     import jax
     import jax.numpy as jnp
 
@@ -133,14 +134,18 @@ def parts(n: int, seed: int, rounds: int = 5) -> dict:
         y1, fine = split_interval(plant, on, t_off, y, peers.TS, config=env.params.config, meters=True)
         return y1, fine["valve_steps"], fine["chamber_steps"]
 
-    def own(plant_p, y, on, t_off):  # as the env runs it: each lane its own plant parameters
-        m = env.core.plant_model(plant_p, env.params.smoothing)
-        return split_interval(m, on, t_off, y, peers.TS, config=env.params.config, meters=True)[0]
+    def own(queue):  # as the env runs it: each lane its own plant parameters
+        def f(plant_p, y, on, t_off):
+            m = env.core.plant_model(plant_p, env.params.smoothing)
+            return split_interval(m, on, t_off, y, peers.TS, config=env.params.config, meters=True, queue=queue)[0]
+
+        return jax.jit(jax.vmap(f))
 
     split = jax.jit(jax.vmap(one))
-    split_own = jax.jit(jax.vmap(own))
+    split_own, split_queue = own(None), own(env.core.queue)
     out = jax.block_until_ready(split(state.y, cmd.on, cmd.t_off))
-    jax.block_until_ready(split_own(state.plant, state.y, cmd.on, cmd.t_off))
+    for f in (split_own, split_queue):
+        jax.block_until_ready(f(state.plant, state.y, cmd.on, cmd.t_off))
 
     def median_time(fn):
         ts = []
@@ -155,10 +160,12 @@ def parts(n: int, seed: int, rounds: int = 5) -> dict:
         return env.step(acts)[0]
 
     t_env = median_time(env_step)
+    t_queue = median_time(lambda: split_queue(state.plant, state.y, cmd.on, cmd.t_off))
     t_split = median_time(lambda: split_own(state.plant, state.y, cmd.on, cmd.t_off))
     t_one = median_time(lambda: split(state.y, cmd.on, cmd.t_off))
     vs, cs = np.asarray(out[1]), np.asarray(out[2])
-    return {"batch": n, "env_step_s": t_env, "split_s": t_split, "split_share": t_split / t_env,
+    return {"batch": n, "queue": env.core.queue, "env_step_s": t_env, "split_queue_s": t_queue,
+            "split_share": t_queue / t_env, "split_s": t_split, "queue_speedup": t_split / t_queue,
             "split_one_plant_s": t_one,
             "valve_steps_mean": float(vs.mean()), "valve_steps_max": int(vs.max()),
             "chamber_steps_mean": float(cs.mean()), "chamber_steps_max": int(cs.max())}  # fmt: skip
@@ -196,10 +203,13 @@ def main(argv=None) -> dict:
         cont.append((f"single@{tol:g}", "single", 1, tol, env))
     for n in args.batches:
         for tol in env_tols if n == 256 else [1e-4]:
-            v = gym.make_vec(ENV_ID, num_envs=n, vectorization_mode="vector_entry_point",
-                             config=interval_config(stiff=True, tol=tol))  # fmt: skip
-            v.reset(seed=args.seed)
-            cont.append((f"vec{n}@{tol:g}", "vec", n, tol, v))
+            # the default (the split scheme's work queues, `ClutchVectorEnv`), and at 256 the vmapped loops beside it
+            for queue in ("default", None) if (n == 256 and tol == 1e-4) else ("default",):
+                kw = {} if queue == "default" else {"queue": queue}
+                v = gym.make_vec(ENV_ID, num_envs=n, vectorization_mode="vector_entry_point",
+                                 config=interval_config(stiff=True, tol=tol), **kw)  # fmt: skip
+                v.reset(seed=args.seed)
+                cont.append((f"vec{n}{'' if queue == 'default' else '-noqueue'}@{tol:g}", "vec", n, tol, v))
     y0 = np.asarray(next(c[4] for c in cont if c[1] == "single").unwrapped.state.y)[:16]  # the loop's start
 
     def rate(kind, obj, n, duties):
@@ -228,6 +238,8 @@ def main(argv=None) -> dict:
         vals = rates[key]
         ratios = [v / c for v, c in zip(vals, rates[base])]
         rows.append({"run": key, "kind": kind, "batch": n, "tol": tol, "env_steps_per_s": statistics.median(vals),
+                     "queue": getattr(getattr(obj, "unwrapped", obj), "core", None) is not None
+                              and obj.unwrapped.core.queue is not None,
                      "rates": vals, "ratio_vs_cvodes": statistics.median(ratios), "ratios": ratios,
                      "x_pst_max_um": acc["x_pst_max_um"][_accuracy_key(kind, tol)],
                      "p_ch_max_pa": acc["p_ch_max_pa"][_accuracy_key(kind, tol)]})  # fmt: skip
@@ -244,7 +256,7 @@ def main(argv=None) -> dict:
             continue
         if r["kind"] == "single":
             targets[f"a single M0 env >= 1x the CVODES env loop at {args.cvodes_tols[0]:g}"] = r["ratio_vs_cvodes"] >= 1.0
-        elif r["kind"] == "vec" and r["batch"] >= 256:
+        elif r["kind"] == "vec" and r["batch"] >= 256 and "noqueue" not in r["run"]:
             targets[f"make_vec at batch {r['batch']} >= 10x the CVODES env loop at {args.cvodes_tols[0]:g}"] = (
                 r["ratio_vs_cvodes"] >= 10.0)  # fmt: skip
     calls = next(c[4].calls for c in cont if c[0] == base)
@@ -265,7 +277,8 @@ def _label(r: dict) -> str:
         return f"CVODES env loop (CasADi), rtol = atol {r['tol']:g}"
     if r["kind"] == "single":
         return f"gymnasium.make, one env, {r['tol']:g}"
-    return f"gymnasium.make_vec, {r['batch']} envs, {r['tol']:g}"
+    how = "" if r.get("queue") or r["kind"] != "vec" else ", queue=None (vmapped loops)"
+    return f"gymnasium.make_vec, {r['batch']} envs, {r['tol']:g}{how}"
 
 
 def render(p: dict) -> str:
@@ -289,17 +302,18 @@ def render(p: dict) -> str:
     L += ["", f"CVODES calls per interval: {p['cvodes_calls_per_step']:.2f}.", ""]
     w = p.get("parts")
     if w:
-        lock = w["valve_steps_max"] / w["valve_steps_mean"]
-        L += [f"Where a make_vec step's time goes at batch {w['batch']}: the step {w['env_step_s'] * 1e3:.0f} ms, the "
-              f"split interval alone (vmapped, same states, duties and per-lane plant parameters) "
-              f"{w['split_s'] * 1e3:.0f} ms ({100 * w['split_share']:.0f} %)"
-              + (f"; with one plant shared by the lanes {w['split_one_plant_s'] * 1e3:.0f} ms"
-                 if "split_one_plant_s" in w else "") + f". Solver steps per lane: valve blocks {w['valve_steps_mean']:.1f} on "
-              f"average, {w['valve_steps_max']} for the slowest of {4 * w['batch']}; chamber block "
-              f"{w['chamber_steps_mean']:.1f} / {w['chamber_steps_max']}. The vmapped loops run to their slowest "
-              f"lane, so every lane pays {lock:.1f}x its own valve steps: a scheme that did only each lane's own "
-              f"steps would bound the step at {100 * (1 - w['split_share'] + w['split_share'] / lock):.0f} % of "
-              "today's.", ""]  # fmt: skip
+        lock_v = w["valve_steps_max"] / w["valve_steps_mean"]
+        lock_c = w["chamber_steps_max"] / w["chamber_steps_mean"]
+        L += [f"Where a make_vec step's time goes at batch {w['batch']}: the step {w['env_step_s'] * 1e3:.0f} ms, of "
+              f"which the split interval (the same states, duties and per-lane plant parameters, on the work queues "
+              f"of {w['queue']:g} lane per env) {w['split_queue_s'] * 1e3:.0f} ms ({100 * w['split_share']:.0f} %). The "
+              f"same interval with the vmapped loops (queue=None) {w['split_s'] * 1e3:.0f} ms "
+              f"({w['queue_speedup']:.2f}x the queues' time; with one plant shared by the lanes "
+              f"{w['split_one_plant_s'] * 1e3:.0f} ms). Solver steps per block (the same on both paths): valve blocks "
+              f"{w['valve_steps_mean']:.1f} on average, {w['valve_steps_max']} for the slowest of {4 * w['batch']} "
+              f"({lock_v:.1f}x); chamber blocks {w['chamber_steps_mean']:.1f} / {w['chamber_steps_max']} "
+              f"({lock_c:.1f}x): the vmapped loops make every block pay the slowest one's steps, the queues do not.",
+              ""]  # fmt: skip
     L += [f"- {k}: {'met' if v else 'NOT met'}" for k, v in p["targets"].items()] + [""]
     return "\n".join(L) + "\n"
 

@@ -354,7 +354,7 @@ def _env_and_compile_targets(ep, ct, tp, bm=None) -> list[str]:
         base = next(r for r in ep["rows"] if r["run"] == ep["base"])
         peer = f"CVODES env loop at {base['tol']:g}: {base['env_steps_per_s']:.0f} env steps/s"
         for r in ep["rows"]:
-            if r["tol"] != 1e-4 or r["kind"] == "cvodes":
+            if r["tol"] != 1e-4 or r["kind"] == "cvodes" or "noqueue" in r["run"]:  # the vmapped loops: a side row
                 continue
             if r["kind"] == "single":
                 rows.append(("a single M0 env >= 1x the CVODES env loop", peer, f"{r['env_steps_per_s']:.0f} env steps/s",

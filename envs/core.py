@@ -72,6 +72,13 @@ class ClutchCore(Environment):
             ``rk4_substeps`` per interval, the input held at its value at the interval's start;
             docs/rl.md). The resolved value is `integrator_kind`.
         rk4_substeps: RK4 steps per 5 ms interval [-].
+        queue: the split integrator only: ``None`` (the default), or under vmap the batch's valve
+            and chamber blocks on work queues of ceil(``queue`` B) and ceil(``queue`` B / 4)
+            lanes (`epcjax.solvers.split_interval`'s ``queue``: each lane takes the next block
+            when its own is done, instead of every vmapped loop running until the batch's
+            slowest block is done; the same steps, results equal to rounding). Forward only: a
+            core that reverse-mode AD differentiates (BPTT) keeps ``None``. `ClutchVectorEnv`
+            sets 1.0 on M0 (docs/performance.md).
         n_sub: plant samples per interval in ``info["x_fine"]`` (t_k + i Ts/n_sub, i < n_sub) [-].
         sensor: the measurement (`envs.observations.Sensor`; default noise of ``params.noise``
             on the exact outputs).
@@ -91,6 +98,7 @@ class ClutchCore(Environment):
     currents: bool = eqx.field(static=True, default=False)
     integrator: str = eqx.field(static=True, default="auto")
     rk4_substeps: int = eqx.field(static=True, default=5)
+    queue: float | None = eqx.field(static=True, default=None)
     n_sub: int = eqx.field(static=True, default=1)
     sensor: Sensor = eqx.field(static=True, default=UniformNoise(IdealSensor()))
     plant_sampler: PlantSampler = eqx.field(static=True, default=DomainRandomisation(NominalPlant()))
@@ -111,6 +119,12 @@ class ClutchCore(Environment):
             raise ValueError(f"integrator='split' splits M0's valve blocks off and is for M0 only, got model {self.model!r}")
         if self.n_sub < 1:
             raise ValueError(f"n_sub must be >= 1, got {self.n_sub}")
+        if self.queue is not None:
+            q = self.queue
+            if isinstance(q, bool) or not isinstance(q, (int, float, np.integer, np.floating)) or not 0 < q < np.inf:
+                raise ValueError(f"queue must be None or a number of lanes per env > 0, got {q!r}")
+            if self.integrator_kind != "split":
+                raise ValueError(f"queue is for the split integrator (M0), not {self.integrator_kind!r} ({self.model.upper()})")
         if self.rk4_substeps < 1:
             raise ValueError(f"rk4_substeps must be >= 1, got {self.rk4_substeps}")
         if self.integrator_kind == "rk4" and self.rk4_substeps % self.n_sub != 0:
@@ -214,7 +228,7 @@ class ClutchCore(Environment):
         resolved integrator."""
         if self.integrator_kind == "split":
             y1, fine = split_interval(metered.inner, cmd.on, cmd.t_off, y, TS, config=params.config,
-                                      n_sub=self.n_sub, meters=True)  # fmt: skip
+                                      n_sub=self.n_sub, meters=True, queue=self.queue)  # fmt: skip
             return y1, fine["result_code"], fine["num_steps"], fine["y"]
         if self.integrator_kind == "rk4":
             y1, code, n, ys = rk4_interval(metered, inputs, y, t0, TS, self.rk4_substeps, save=self.n_sub > 1)

@@ -41,6 +41,9 @@ from .gym_env import action_space, build, compiled, observation_space, vmapped
 AUTORESET_MODES = {"next_step": AutoresetMode.NEXT_STEP, "same_step": AutoresetMode.SAME_STEP}
 
 
+QUEUE = 1.0  # M0: the split scheme's queue lanes per env (`envs.core.ClutchCore` queue; docs/performance.md)
+
+
 def as_autoreset_mode(mode: str | AutoresetMode) -> AutoresetMode:
     """``mode`` as an `AutoresetMode`: ``AutoresetMode.NEXT_STEP``/``SAME_STEP`` or their names
     (``"next_step"``, ``"same_step"``, any case, or Gymnasium's values ``"NextStep"``,
@@ -132,6 +135,8 @@ class ClutchVectorEnv(VectorEnv):
         self.num_envs = int(num_envs)
         self.metadata = dict(type(self).metadata, autoreset_mode=mode)  # per instance; the class dict stays
         self.autoreset_mode = mode
+        if "queue" not in kw and str(model).lower() == "m0" and kw.get("integrator", "auto") in ("auto", "split"):
+            kw["queue"] = QUEUE  # nothing differentiates a Gymnasium env: the split scheme's work queues
         self.core, self.params = build(model, action, reference, episode_steps, **kw)
         self.single_observation_space = observation_space(self.core)
         self.single_action_space = action_space(self.core)

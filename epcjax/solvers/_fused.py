@@ -57,7 +57,44 @@ class _State(NamedTuple):
     result: jax.Array
 
 
-def integrate(
+class Loop(NamedTuple):
+    """One problem's fused loop, unrun: its initial state, ``cond`` and ``body`` (`integrate`)."""
+
+    init: _State
+    cond: Callable[[_State], jax.Array]
+    body: Callable[[_State], _State]
+    max_steps: int
+    t1: jax.Array
+    n_save: int
+
+
+def integrate(step_rhs: Callable, z0, t0, t1, ts, jumps, *, kind: str = "lax", checkpoints: int | None = None,
+              **kw) -> Result:  # fmt: skip
+    """Integrate dz/dt = f(t, z) from ``t0`` to ``t1``, saving on ``ts`` (non-decreasing, inside
+    [t0, t1]): the while loop of `loop`'s pieces (its arguments and ``kind``, ``checkpoints``).
+
+    ``kind="checkpointed"`` only: ``checkpoints`` step states are kept for the backward pass;
+    ``None``: all ``max_steps`` (nothing is recomputed; memory ``max_steps`` carries, allocated
+    only under reverse-mode AD), else at most this many (the backward pass recomputes steps from
+    them; `quantise` keeps the replay on the forward steps)."""
+    lp = loop(step_rhs, z0, t0, t1, ts, jumps, kind=kind, **kw)
+    # every step kept (checkpoints == max_steps) is equinox's special case without recomputation
+    # and without the treeverse bookkeeping: a reverse gradient in less than half the time of
+    # equinox's default sqrt(2 max_steps) checkpoints (bench/gradients.py)
+    ck = lp.max_steps if checkpoints is None else min(int(checkpoints), lp.max_steps)
+    final = eqxi.while_loop(lp.cond, lp.body, lp.init, max_steps=lp.max_steps, buffers=lambda st: st.ys, kind=kind,
+                            **({"checkpoints": ck} if kind == "checkpointed" else {}))  # fmt: skip
+    return finish(lp, final)
+
+
+def finish(lp: Loop, final: _State) -> Result:
+    """The `Result` of a loop's final state."""
+    result = jnp.where(final.t >= lp.t1, SUCCESS, jnp.where(final.result != SUCCESS, final.result, MAX_STEPS))
+    return Result(final.ys[: lp.n_save], final.z, final.t, final.num_steps, final.num_accepted, final.num_rejected,
+                  result)  # fmt: skip
+
+
+def loop(
     step_rhs: Callable,
     z0,
     t0,
@@ -77,10 +114,9 @@ def integrate(
     autonomous: bool = False,
     fixed_steps: int = 0,
     sparsity: Sparsity | None = None,
-    checkpoints: int | None = None,
-) -> Result:
-    """Integrate dz/dt = f(t, z) from ``t0`` to ``t1``, saving on ``ts`` (non-decreasing, inside
-    [t0, t1]).
+) -> Loop:
+    """The fused loop of dz/dt = f(t, z) from ``t0`` to ``t1``, saving on ``ts`` (non-decreasing,
+    inside [t0, t1]), as its pieces (`Loop`); `integrate` runs it.
 
     Args:
         step_rhs: ``step_rhs(t_start, t_stop) -> f(t, z)``: the vector field for one step that
@@ -89,14 +125,11 @@ def integrate(
         jumps: switching instants (sorted, may lie outside [t0, t1]) or ``None``.
         rtol, atol: mixed error test on the RMS norm of ``err / (atol + rtol max(|z|, |z_new|))``.
         max_steps: step budget (accepted + rejected), as diffrax's.
-        kind: ``"lax"`` (forward-mode AD) or ``"checkpointed"`` (reverse-mode AD).
+        kind: ``"lax"`` (forward-mode AD) or ``"checkpointed"`` (reverse-mode AD): the loop it is
+            built for (rolled or unrolled stages by default, the fixed-step save loop).
         autonomous: f does not depend on t within a step (skip df/dt).
         solver: the Rosenbrock method (default `Rodas5P`); control: `StepControl` settings.
         sparsity: a `Sparsity` of df/dz (fewer evaluations for the Jacobian), or ``None``.
-        checkpoints: ``kind="checkpointed"`` only: step states kept for the backward pass;
-            ``None``: all ``max_steps`` (nothing is recomputed; memory ``max_steps`` carries,
-            allocated only under reverse-mode AD), else at most this many (the backward pass
-            recomputes steps from them; `quantise` keeps the replay on the forward steps).
         fixed_steps: ``N > 0``: exactly N equal steps, no error control and no landing on
             switching instants (each step holds the input of its start); for short intervals
             with a constant input (the 5 ms control steps of a sampled-data loop).
@@ -217,11 +250,61 @@ def integrate(
         ys=jnp.full((nts + (0 if fixed else 1), n), jnp.inf, dtype),
         num_steps=zero, num_accepted=zero, num_rejected=zero, result=jnp.asarray(SUCCESS, jnp.int32),
     )  # fmt: skip
-    # every step kept (checkpoints == max_steps) is equinox's special case without recomputation
-    # and without the treeverse bookkeeping: a reverse gradient in less than half the time of
-    # equinox's default sqrt(2 max_steps) checkpoints (bench/gradients.py)
-    ck = max_steps if checkpoints is None else min(int(checkpoints), max_steps)
-    final = eqxi.while_loop(cond, body, init, max_steps=max_steps, buffers=lambda st: st.ys, kind=kind,
-                            **({"checkpoints": ck} if kind == "checkpointed" else {}))  # fmt: skip
-    result = jnp.where(final.t >= t1, SUCCESS, jnp.where(final.result != SUCCESS, final.result, MAX_STEPS))
-    return Result(final.ys[:nts], final.z, final.t, final.num_steps, final.num_accepted, final.num_rejected, result)
+    return Loop(init, cond, body, max_steps, t1, nts)
+
+
+def integrate_queue(make: Callable[[object], Loop], problems, n_slots: int) -> Result:
+    """Integrate N independent problems on ``n_slots`` lanes that take the next problem from a
+    queue as soon as theirs is done: each problem's steps are those of `integrate` (the same
+    `Loop`), the results stacked with a leading axis N.
+
+    Why: a vmapped while loop runs every lane until the slowest is done, so each lane pays the
+    slowest lane's step count (the M0 env's valve blocks: 35 steps on average, 106 for the
+    slowest of 1,024). Here the loop runs until the queue is empty, at ``n_slots`` lanes per
+    iteration. Why hand-written: neither JAX nor diffrax schedules a batch of adaptive solves
+    onto fewer lanes.
+
+    Args:
+        make: ``make(problem) -> Loop`` for one problem (the leaves of ``problems`` without their
+            leading axis; traced under vmap).
+        problems: a pytree of arrays with a leading axis N, in queue order (problems likely to take
+            the most steps first: the last ones taken set the tail).
+        n_slots: lanes (static; at most N are used).
+
+    Forward only: the lanes' problems are assigned inside the loop, so it is not reverse-mode
+    differentiable (`integrate` under vmap is); forward-mode AD (jvp) and vmap work.
+    """
+    tree = jax.tree_util
+    N = tree.tree_leaves(problems)[0].shape[0]
+    W = max(1, min(int(n_slots), N))
+
+    def take(idx):
+        return tree.tree_map(lambda a: a[jnp.minimum(idx, N - 1)], problems)
+
+    def step(p, st):
+        lp = make(p)
+        live = lp.cond(st)
+        new = tree.tree_map(lambda a, b: jnp.where(live, a, b), lp.body(st), st)
+        return new, lp.cond(new), finish(lp, new)
+
+    def refill(p):
+        return make(p).init
+
+    def body(q):
+        idx, slots, nxt, out = q
+        slots, live, res = jax.vmap(step)(take(idx), slots)
+        done = ~live & (idx < N)
+        out = tree.tree_map(lambda o, r: o.at[jnp.where(done, idx, N)].set(r, mode="drop"), out, res)
+        new = nxt + jnp.cumsum(done, dtype=nxt.dtype) - 1
+        fill = done & (new < N)
+        idx = jnp.where(done, jnp.where(fill, new, N), idx).astype(idx.dtype)
+        fresh = jax.vmap(refill)(take(idx))
+        slots = tree.tree_map(lambda f, s: jnp.where(fill.reshape((-1,) + (1,) * (f.ndim - 1)), f, s), fresh, slots)
+        return idx, slots, nxt + jnp.sum(done, dtype=nxt.dtype), out
+
+    idx0 = jnp.arange(W, dtype=jnp.int32)
+    slots0 = jax.vmap(refill)(take(idx0))
+    shapes = jax.eval_shape(lambda p, st: finish(make(p), st), take(jnp.int32(0)), tree.tree_map(lambda a: a[0], slots0))
+    out0 = tree.tree_map(lambda s: jnp.zeros((N,) + s.shape, s.dtype), shapes)
+    q = jax.lax.while_loop(lambda q: jnp.any(q[0] < N), body, (idx0, slots0, jnp.asarray(W, jnp.int32), out0))
+    return q[3]

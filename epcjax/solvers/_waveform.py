@@ -31,15 +31,24 @@ Why hand-written: the waveform relaxation over blocks with their own step sizes 
 diffrax (its multi-term solvers share one step sequence); the blocks' steps are the fused
 Rosenbrock loop's, with the configured solver object.
 
+Under `jax.vmap` over a batch, ``queue=`` replaces the vmapped while loops of the blocks (each
+running until the batch's slowest block is done) by two work queues, one for the valve blocks of
+the whole batch and one for its chamber blocks (`_fused.integrate_queue`, through
+`jax.custom_batching.custom_vmap`): every block takes the steps it takes alone, and no lane waits.
+
 Any `epcjax.models.ValveChamberPlant` can be split this way; the plant declares its block rates.
 
 Differentiable like `epcjax.solve`: ``config.adjoint="forward"`` runs the blocks' loops for
 forward-mode AD, the default ``"recursive"`` the checkpointed loops for reverse mode (the step
-sizes are not differentiated).
+sizes are not differentiated). The queues are not reverse-mode differentiable.
 """
 
 from __future__ import annotations
 
+import math
+from typing import NamedTuple
+
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -90,6 +99,7 @@ def split_interval(
     meters: bool = False,
     grid: int = GRID,
     sweeps: int = 1,
+    queue: float | None = None,
 ) -> tuple[Float[Array, " n"], dict]:
     """Integrate a valve/chamber plant over one PWM interval [0, Ts] by waveform relaxation
     (module docstring).
@@ -110,6 +120,12 @@ def split_interval(
             integrated in the chamber block (static).
         grid: at least this many grid intervals for the strokes (static; `grid_intervals`).
         sweeps: waveform-relaxation sweeps (static, >= 1).
+        queue: ``None`` (default), or under `jax.vmap` over B lanes: the B n_valves valve blocks
+            run on one work queue of ceil(``queue`` B) lanes and the B chamber blocks on one of
+            ceil(``queue`` B / n_valves) lanes, each lane taking the next block as soon as its own is
+            done, instead of vmapped loops that all run until the slowest lane is done (each
+            block takes the same steps; results equal to rounding). Forward only: not
+            reverse-mode differentiable. Called without vmap: the default path (static).
 
     Returns:
         ``(y1, fine)``: the state at Ts and dict(y (n_sub, n), result (a `RESULTS` item: success,
@@ -131,59 +147,175 @@ def split_interval(
         raise ValueError(f"sweeps must be >= 1, got {sweeps}")
     if n_sub < 1:
         raise ValueError(f"n_sub must be >= 1, got {n_sub}")
+    if queue is not None and (isinstance(queue, bool) or not isinstance(queue, (int, float, np.integer, np.floating))
+                              or not 0 < queue < np.inf):  # fmt: skip
+        raise ValueError(f"queue must be None or a number of lanes per batch lane > 0, got {queue!r}")
     model = model.for_fast_loop()
     nv_, n = model.n_valves, model.n_states
-    nvs = 3 * nv_  # the valve blocks' states come first
     n_m = nv_ if meters else 0
     y0 = jnp.asarray(y0, float)
     if y0.shape != (n + n_m,):
         raise ValueError(f"y0 must have shape ({n + n_m},) ({model.name.upper()}{f' + {n_m} meters' if meters else ''}), "
                          f"got {y0.shape}")  # fmt: skip
-    scale = np.asarray(model.state_scale, dtype=float)
-    vscale = jnp.asarray(scale[:nvs].reshape(nv_, 3))
-    cscale = jnp.asarray(np.concatenate([scale[nvs:], np.full(n_m, 1e-4)]))  # meters as `Metered`
-    ip = model.chamber_pressure_index
-    G = grid_intervals(n_sub, grid)
-    Ts = jnp.asarray(Ts, float)
-    tg = Ts * jnp.arange(G + 1) / G
     kind = "lax" if config.adjoint == "forward" else "checkpointed"
     opts = dict(rtol=config.rtol, atol=config.atol, dt0=config.dt0, pcoeff=config.pcoeff, icoeff=config.icoeff,
-                max_steps=config.max_steps, kind=kind, solver=config.solver, control=config.step_control,
-                checkpoints=config.checkpoints)  # fmt: skip
-    on = jnp.asarray(on, float) > 0.5
-    t_off = jnp.asarray(t_off, float)
-    switches = on & (t_off < Ts)
-
-    def valve_block(k, z0, vs, p_ch, held: bool):
-        return _valve_solve(model, k, z0, vs, on[k], t_off[k], switches[k], p_ch, held, tg, opts)
-
-    def chamber_block(zc0, X, V):
-        return _chamber_solve(model, zc0, cscale, X, V, tg, meters, opts)
-
-    yv0 = y0[:nvs].reshape(nv_, 3)
-    p_ch = jnp.full((G + 1,), y0[nvs + ip])
-    codes = []
-    for sweep in range(sweeps):
-        ys_v, zv, nv, cv = jax.vmap(valve_block, in_axes=(0, 0, 0, None, None))(
-            jnp.arange(nv_), yv0, vscale, p_ch, sweep == 0
-        )
-        ys_c, zc, nc, cc = chamber_block(y0[nvs:], ys_v[:, :, 2].T, ys_v[:, :, 1].T)
-        p_ch = ys_c[:, ip]
-        codes += [cv, cc[None]]
-    code = jnp.concatenate(codes)
-    first_bad = jnp.argmax(code != _fused.SUCCESS)
-    result = jnp.where(jnp.any(code != _fused.SUCCESS), code[first_bad], _fused.SUCCESS).astype(jnp.int32)
-    y1 = jnp.concatenate([zv.reshape(-1), zc])
-    every = G // n_sub
-    fine = jnp.concatenate([ys_v[:, ::every][:, :n_sub].transpose(1, 0, 2).reshape(n_sub, nvs),
-                            ys_c[::every][:n_sub]], axis=1)  # fmt: skip
-    return y1, dict(y=fine, result=from_code(result), result_code=result, num_steps=nc + jnp.max(nv),
+                max_steps=config.max_steps, kind=kind, solver=config.solver, control=config.step_control)  # fmt: skip
+    spec = _Spec(G=grid_intervals(n_sub, grid), n_sub=n_sub, meters=meters, sweeps=sweeps, opts=opts,
+                 checkpoints=config.checkpoints, queue=queue)  # fmt: skip
+    args = (jnp.asarray(on, float), jnp.asarray(t_off, float), y0, jnp.asarray(Ts, float))
+    if queue is None:
+        out = _lane(spec, model, *args)
+    else:
+        dyn, static = eqx.partition(model, eqx.is_array)
+        out = _queued(spec, static)(dyn, *args)
+    y1, fine_y, result, nc, nv = out
+    return y1, dict(y=fine_y, result=from_code(result), result_code=result, num_steps=nc + jnp.max(nv, axis=-1),
                     valve_steps=nv, chamber_steps=nc)  # fmt: skip
 
 
-def _valve_solve(model: ValveChamberPlant, k, z0, vs, on_k, t_off_k, switches_k, p_ch, held: bool, tg, opts: dict):
-    """Valve ``k``'s block over [0, tg[-1]] (step 1 of the module docstring): states on ``tg``,
-    final state, steps, result code. ``p_ch`` (G+1,) [Pa] on ``tg``; ``held``: use p_ch[0]."""
+class _Spec(NamedTuple):
+    """The static settings of a split interval."""
+
+    G: int
+    n_sub: int
+    meters: bool
+    sweeps: int
+    opts: dict
+    checkpoints: int | None
+    queue: float | None
+
+
+def _scales(model: ValveChamberPlant, meters: bool):
+    """(valve block scales (n_valves, 3), chamber block scales (n_chamber + meters,))."""
+    nv_ = model.n_valves
+    scale = np.asarray(model.state_scale, dtype=float)
+    vscale = jnp.asarray(scale[: 3 * nv_].reshape(nv_, 3))
+    return vscale, jnp.asarray(np.concatenate([scale[3 * nv_ :], np.full(nv_ if meters else 0, 1e-4)]))  # meters as `Metered`
+
+
+def _sweeps(spec: _Spec, model: ValveChamberPlant, y0, solve_valves, solve_chamber):
+    """The waveform-relaxation sweeps (module docstring, steps 1-3) and the assembled outputs, for one
+    lane (y0 (n,)) or a batch (y0 (B, n)): ``solve_valves(p_ch, held)`` and
+    ``solve_chamber(ys_v, valve_steps)`` solve the blocks. Returns (y1, fine y, result code, chamber steps, valve steps)."""
+    nvs = 3 * model.n_valves
+    ip = model.chamber_pressure_index
+    p_ch = jnp.broadcast_to(y0[..., nvs + ip, None], y0.shape[:-1] + (spec.G + 1,))
+    codes = []
+    for sweep in range(spec.sweeps):
+        ys_v, zv, nv, cv = solve_valves(p_ch, sweep == 0)  # (..., n_valves, G+1, 3), (..., n_valves, 3), ...
+        ys_c, zc, nc, cc = solve_chamber(ys_v, nv)  # (..., G+1, n_c), (..., n_c), ...
+        p_ch = ys_c[..., ip]
+        codes += [cv, cc[..., None]]
+    code = jnp.concatenate(codes, axis=-1)
+    bad = code != _fused.SUCCESS
+    first_bad = jnp.argmax(bad, axis=-1)
+    result = jnp.where(jnp.any(bad, axis=-1), jnp.take_along_axis(code, first_bad[..., None], axis=-1)[..., 0],
+                       _fused.SUCCESS).astype(jnp.int32)  # fmt: skip
+    lead = y0.shape[:-1]
+    y1 = jnp.concatenate([zv.reshape(lead + (nvs,)), zc], axis=-1)
+    every = spec.G // spec.n_sub
+    fv = jnp.moveaxis(ys_v[..., ::every, :][..., : spec.n_sub, :], -2, -3)  # (..., n_sub, n_valves, 3)
+    fine = jnp.concatenate([fv.reshape(lead + (spec.n_sub, nvs)), ys_c[..., ::every, :][..., : spec.n_sub, :]], axis=-1)
+    return y1, fine, result, nc, nv
+
+
+def _lane(spec: _Spec, model: ValveChamberPlant, on, t_off, y0, Ts):
+    """One lane: the valve blocks vmapped, each block a while loop (`_fused.integrate`); under an
+    outer vmap every loop runs until the batch's slowest lane is done. Reverse-mode differentiable."""
+    nv_ = model.n_valves
+    vscale, cscale = _scales(model, spec.meters)
+    tg = Ts * jnp.arange(spec.G + 1) / spec.G
+    opts = dict(spec.opts, checkpoints=spec.checkpoints)
+    on = on > 0.5
+    switches = on & (t_off < Ts)
+
+    def solve_valves(p_ch, held):
+        def one(k, z0, vs):
+            return _valve_solve(model, k, z0, vs, on[k], t_off[k], switches[k], p_ch, held, tg, opts)
+
+        return jax.vmap(one)(jnp.arange(nv_), y0[: 3 * nv_].reshape(nv_, 3), vscale)
+
+    def solve_chamber(ys_v, valve_steps):
+        return _chamber_solve(model, y0[3 * nv_ :], cscale, ys_v[:, :, 2].T, ys_v[:, :, 1].T, tg, spec.meters, opts)
+
+    return _sweeps(spec, model, y0, solve_valves, solve_chamber)
+
+
+def _queued(spec: _Spec, static):
+    """`_lane` of the model ``eqx.combine(dyn, static)`` as a `jax.custom_batching.custom_vmap`:
+    called alone it is `_lane`; under vmap it is `_batch` (the queues)."""
+
+    @jax.custom_batching.custom_vmap
+    def split(dyn, on, t_off, y0, Ts):
+        return _lane(spec, eqx.combine(dyn, static), on, t_off, y0, Ts)
+
+    @split.def_vmap
+    def rule(B, in_batched, dyn, on, t_off, y0, Ts):
+        b_dyn, b_on, b_off, b_y0, b_ts = in_batched
+        on, t_off, y0, Ts = (a if b else jnp.broadcast_to(a, (B,) + a.shape)
+                             for a, b in zip((on, t_off, y0, Ts), (b_on, b_off, b_y0, b_ts)))  # fmt: skip
+
+        def model_of(lane):
+            leaves = jax.tree_util.tree_map(lambda a, b: a[lane] if b else a, dyn, b_dyn)
+            return eqx.combine(leaves, static)
+
+        out = _batch(spec, model_of, on, t_off, y0, Ts)
+        return out, jax.tree_util.tree_map(lambda _: True, out)
+
+    return split
+
+
+def _batch(spec: _Spec, model_of, on, t_off, y0, Ts):
+    """A batch of B lanes (leading axes B; ``model_of(lane)`` the lane's model): the B n_valves valve
+    blocks on one queue of ceil(``spec.queue`` B) lanes, then the B chamber blocks on one of
+    ceil(``spec.queue`` B / n_valves) lanes (`_fused.integrate_queue`). Each block takes the
+    steps it takes under `_lane`. Forward only (no reverse-mode AD)."""
+    m0 = model_of(0)
+    nv_, B = m0.n_valves, y0.shape[0]
+    vscale, cscale = _scales(m0, spec.meters)
+    G = spec.G
+    tgs = Ts[:, None] * jnp.arange(G + 1) / G  # (B, G+1)
+    on = on > 0.5
+    switches = on & (t_off < Ts[:, None])
+    yv0 = y0[:, : 3 * nv_].reshape(B, nv_, 3)
+    opts = spec.opts
+    # queue order: the valves switched on first (they take ~2x the steps of the others)
+    order = jnp.argsort(-on.reshape(-1).astype(jnp.int32), stable=True)
+    vprob = dict(lane=jnp.repeat(jnp.arange(B), nv_)[order], k=jnp.tile(jnp.arange(nv_), B)[order])
+    unorder = jnp.argsort(order)
+
+    def solve_valves(p_ch, held):
+        def make(p):
+            b, k = p["lane"], p["k"]
+            rhs, zs0, jumps = _valve_problem(model_of(b), k, yv0[b, k], vscale[k], on[b, k], t_off[b, k], switches[b, k],
+                                             p_ch[b], held, tgs[b])  # fmt: skip
+            return _fused.loop(rhs, zs0, tgs[b, 0], tgs[b, -1], tgs[b], jumps, autonomous=held, **opts)
+
+        res = _fused.integrate_queue(make, vprob, math.ceil(spec.queue * B))
+        res = jax.tree_util.tree_map(lambda a: a[unorder].reshape((B, nv_) + a.shape[1:]), res)
+        return res.ys * vscale[None, :, None, :], res.z_final * vscale, res.num_steps, res.result
+
+    def solve_chamber(ys_v, valve_steps):
+        # queue order: the lanes whose valves took the most steps first
+        corder = jnp.argsort(-jnp.sum(valve_steps, axis=-1), stable=True)
+
+        def make(p):
+            b = p["lane"]
+            rhs, zs0, sparsity = _chamber_problem(model_of(b), y0[b, 3 * nv_ :], cscale, ys_v[b, :, :, 2].T,
+                                                  ys_v[b, :, :, 1].T, tgs[b], spec.meters)  # fmt: skip
+            return _fused.loop(rhs, zs0, tgs[b, 0], tgs[b, -1], tgs[b], None, autonomous=False, sparsity=sparsity,
+                               **opts)  # fmt: skip
+
+        res = _fused.integrate_queue(make, dict(lane=corder), math.ceil(spec.queue * B / nv_))
+        res = jax.tree_util.tree_map(lambda a: a[jnp.argsort(corder)], res)
+        return res.ys * cscale, res.z_final * cscale, res.num_steps, res.result
+
+    return _sweeps(spec, m0, y0, solve_valves, solve_chamber)
+
+
+def _valve_problem(model: ValveChamberPlant, k, z0, vs, on_k, t_off_k, switches_k, p_ch, held: bool, tg):
+    """Valve ``k``'s block over [0, tg[-1]] as `_fused` takes it: (step_rhs, scaled z0, jumps).
+    ``p_ch`` (G+1,) [Pa] on ``tg``; ``held``: use p_ch[0]."""
 
     def step_rhs(t_start, t_stop):
         md = jnp.where(on_k & (t_start < t_off_k), 1.0, 0.0)  # the duty on this step (steps land on t_off)
@@ -195,13 +327,20 @@ def _valve_solve(model: ValveChamberPlant, k, z0, vs, on_k, t_off_k, switches_k,
         return f
 
     jumps = jnp.where(switches_k, t_off_k, jnp.inf)[None]  # inf: no switch-off inside the interval
-    res = _fused.integrate(step_rhs, z0 / vs, tg[0], tg[-1], tg, jumps, autonomous=held, **opts)
+    return step_rhs, z0 / vs, jumps
+
+
+def _valve_solve(model: ValveChamberPlant, k, z0, vs, on_k, t_off_k, switches_k, p_ch, held: bool, tg, opts: dict):
+    """Valve ``k``'s block over [0, tg[-1]] (step 1 of the module docstring): states on ``tg``,
+    final state, steps, result code (`_valve_problem`)."""
+    step_rhs, zs0, jumps = _valve_problem(model, k, z0, vs, on_k, t_off_k, switches_k, p_ch, held, tg)
+    res = _fused.integrate(step_rhs, zs0, tg[0], tg[-1], tg, jumps, autonomous=held, **opts)
     return res.ys * vs, res.z_final * vs, res.num_steps, res.result
 
 
-def _chamber_solve(model: ValveChamberPlant, zc0, cscale, X, V, tg, meters: bool, opts: dict):
-    """The chamber/piston block (and the meters) over [0, tg[-1]] (step 2 of the module
-    docstring), the strokes from `hermite` of X, V (G+1, n_valves) [m, m/s] on ``tg``."""
+def _chamber_problem(model: ValveChamberPlant, zc0, cscale, X, V, tg, meters: bool):
+    """The chamber/piston block (and the meters) over [0, tg[-1]] as `_fused` takes it: (step_rhs,
+    scaled z0, sparsity); the strokes from `hermite` of X, V (G+1, n_valves) [m, m/s] on ``tg``."""
     n_c = model.n_states - 3 * model.n_valves
 
     def step_rhs(t_start, t_stop):
@@ -212,7 +351,12 @@ def _chamber_solve(model: ValveChamberPlant, zc0, cscale, X, V, tg, meters: bool
 
         return f
 
-    sparsity = _chamber_sparsity(n_c, zc0.shape[0] - n_c)
-    res = _fused.integrate(step_rhs, zc0 / cscale, tg[0], tg[-1], tg, None, autonomous=False, sparsity=sparsity,
-                                **opts)  # fmt: skip
+    return step_rhs, zc0 / cscale, _chamber_sparsity(n_c, zc0.shape[0] - n_c)
+
+
+def _chamber_solve(model: ValveChamberPlant, zc0, cscale, X, V, tg, meters: bool, opts: dict):
+    """The chamber/piston block (step 2 of the module docstring, `_chamber_problem`): states on
+    ``tg``, final state, steps, result code."""
+    step_rhs, zs0, sparsity = _chamber_problem(model, zc0, cscale, X, V, tg, meters)
+    res = _fused.integrate(step_rhs, zs0, tg[0], tg[-1], tg, None, autonomous=False, sparsity=sparsity, **opts)
     return res.ys * cscale, res.z_final * cscale, res.num_steps, res.result

@@ -69,3 +69,30 @@ def test_the_env_builder_rejects_bad_jitters():
     with pytest.raises(ValueError, match="length_jitter must be an integer >= 0"):
         build("m2", length_jitter=-5)
     assert isinstance(build("m2", length_jitter=3)[0], ClutchCore)
+
+
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        (dict(model="m0", queue=0), r"queue must be None or a number of lanes per env > 0, got 0"),
+        (dict(model="m0", queue=True), r"queue must be None or a number of lanes per env > 0, got True"),
+        (dict(model="m0", queue=NAN), r"queue must be None or a number of lanes per env > 0, got nan"),
+        (dict(model="m1", queue=1.0), r"queue is for the split integrator \(M0\), not 'adaptive' \(M1\)"),
+        (dict(model="m0", integrator="adaptive", queue=1.0), r"queue is for the split integrator"),
+    ],
+)
+def test_a_queue_needs_the_split_integrator_and_a_positive_lane_count(kw, match):
+    with pytest.raises(ValueError, match=match):
+        ClutchCore(**kw)
+
+
+def test_the_vector_env_queues_the_split_scheme_and_nothing_else():
+    """`ClutchVectorEnv` (what make_vec returns) sets the split scheme's work queues on M0 (no
+    Gymnasium env is differentiated), leaves them off elsewhere and takes an explicit None."""
+    from envs.vector import QUEUE, ClutchVectorEnv
+
+    assert ClutchVectorEnv(num_envs=2, model="m0").core.queue == QUEUE == 1.0
+    assert ClutchVectorEnv(num_envs=2, model="m0", queue=None).core.queue is None
+    assert ClutchVectorEnv(num_envs=2, model="m0", integrator="adaptive").core.queue is None
+    assert ClutchVectorEnv(num_envs=2, model="m1").core.queue is None
+    assert ClutchCore(model="m0").queue is None  # the core alone (what BPTT differentiates): off

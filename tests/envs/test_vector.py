@@ -194,12 +194,13 @@ def test_m0_vector_equals_single_envs_and_a_failing_lane_truncates_alone():
     for step; then a plant the solver cannot integrate (V_d = NaN) put into lane 1 only truncates
     lane 1 with ``info["failure"]``, every lane's observation and reward stay finite, and lanes 0
     and 2 go on exactly as their single envs (a failure does not leak across the batch: the
-    batched while loops run every lane to its own end)."""
+    vector env runs the split scheme's blocks on work queues, each block to its own end)."""
     import equinox as eqx
 
     kw = dict(model="m0", action="discrete", episode_steps=50)  # the single env compiled by test_check_env
     seeds = [5, 6, 7]
     venv = ClutchVectorEnv(num_envs=3, autoreset_mode="same_step", **kw)
+    assert venv.core.queue == 1.0 and venv.core.integrator_kind == "split"
     singles = [gymnasium.make("epcjax/ClutchM0-v0", **kw).unwrapped for _ in seeds]
     obs_v, _ = venv.reset(seed=seeds)
     for i, (env, s) in enumerate(zip(singles, seeds)):

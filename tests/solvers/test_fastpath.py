@@ -400,3 +400,32 @@ def test_filter_jit_compiler_options_fail_safe(monkeypatch):
     assert np.array_equal(bad(m, x), 3.0 * x) and bad.options_disabled
     with pytest.raises(TypeError):  # errors of the function itself are not swallowed
         FilterJit(lambda m, x: m.k * x + "a")(m, x)
+
+
+def test_the_work_queue_runs_each_problem_as_its_own_loop():
+    """`_fused.integrate_queue`: 37 decays dz/dt = -lam z (lam from 1 to 1e4 per second, so from a
+    handful to hundreds of steps) over horizons of their own, on 5 lanes that take the next
+    problem when theirs is done: every problem takes exactly the steps of its own `integrate`
+    loop (vmapped), its samples are that loop's (to rounding: the lanes are vectorised 5 and 37
+    wide) and the closed form to the tolerance."""
+    from epcjax.solvers import _fused
+
+    n = 37
+    rng = np.random.default_rng(3)
+    problems = dict(lam=jnp.asarray(rng.permutation(np.geomspace(1.0, 1e4, n))), t1=jnp.linspace(0.5, 2.0, n))
+    problems["ts"] = problems["t1"][:, None] * jnp.linspace(0.0, 1.0, 11)
+    kw = dict(rtol=1e-8, atol=1e-10, dt0=1e-4, pcoeff=0.0, icoeff=1.0, max_steps=4096, autonomous=True)
+
+    def args(p):
+        return (lambda t0, t1: lambda t, z: -p["lam"] * z), jnp.array([1.0, 2.0]), 0.0, p["t1"], p["ts"], None
+
+    queued = jax.jit(lambda ps: _fused.integrate_queue(lambda p: _fused.loop(*args(p), **kw), ps, 5))(problems)
+    plain = jax.jit(jax.vmap(lambda p: _fused.integrate(*args(p), **kw)))(problems)
+    steps = np.asarray(plain.num_steps)
+    assert steps.max() > 5 * steps.min()  # the problems take very different step counts
+    np.testing.assert_array_equal(np.asarray(queued.num_steps), steps)
+    np.testing.assert_array_equal(np.asarray(queued.result), np.zeros(n, int))
+    np.testing.assert_allclose(np.asarray(queued.ys), np.asarray(plain.ys), rtol=1e-9, atol=1e-12)  # lane widths round apart
+    exact = np.exp(-np.asarray(problems["lam"])[:, None] * np.asarray(problems["ts"]))[:, :, None] * np.array([1.0, 2.0])
+    np.testing.assert_allclose(np.asarray(queued.ys), exact, rtol=1e-5, atol=1e-9)
+    np.testing.assert_array_equal(np.asarray(queued.t_final), np.asarray(problems["t1"]))
