@@ -22,6 +22,19 @@ settings.load_profile("epcjax")
 N_SAVE = 2801
 
 
+def pytest_xdist_make_scheduler(config, log):
+    """pytest-xdist's ``--dist loadfile`` (one file per worker at a time), with tests/analysis as
+    one unit: its background jobs (tests/analysis/conftest.py) then start in one worker only."""
+    from xdist.scheduler import LoadFileScheduling
+
+    class Scheduling(LoadFileScheduling):
+        def _split_scope(self, nodeid):  # private API of pytest-xdist (capped < 4 in pyproject.toml)
+            scope = super()._split_scope(nodeid)
+            return "tests/analysis" if scope.startswith("tests/analysis/") else scope
+
+    return Scheduling(config, log)
+
+
 @pytest.fixture(scope="session")
 def models():
     return {

@@ -7,7 +7,8 @@ the identification data and every fit evaluation) and the solver-heavy blocks ru
 processes (`_worker.py`): M2, M0 (+ the 2-parameter identification), the M0 sensitivity
 equation, M1 + the sharded sweeps (which must set ``XLA_FLAGS`` before JAX is imported), and the
 sweeps on a local Dask cluster of two worker processes (which inherit the job's ``XLA_FLAGS``).
-They start as soon as collection has selected a test that needs them, compile with XLA's backend
+They start as soon as collection has selected a test that needs them (under pytest-xdist: when
+the worker that runs this directory reaches its first test here), compile with XLA's backend
 optimisation off, and are awaited by their tests, which run last; this process meanwhile runs
 the stability tests and the cheap ones.
 
@@ -58,9 +59,26 @@ def pytest_collection_modifyitems(session, config, items):
     # process does its own work while the jobs run instead of idling at the first wait.
     waits = tuple(p for prefixes, _ in WORKERS.values() for p in prefixes)
     items.sort(key=lambda it: str(it.path).startswith(here) and it.name.startswith(waits))
-    for job, (prefixes, env_extra) in WORKERS.items():
-        if job in _JOBS or not any(n.startswith(prefixes) for n in names):
+    _NEEDED[:] = [job for job, (prefixes, _) in WORKERS.items() if any(n.startswith(prefixes) for n in names)]
+    # Under pytest-xdist every worker collects every test, but one worker runs this directory
+    # (tests/conftest.py schedules it as one unit): that worker starts the jobs at its first test here.
+    if not hasattr(config, "workerinput"):
+        _start_jobs()
+
+
+_NEEDED: list[str] = []
+
+
+@pytest.fixture(autouse=True)
+def _jobs_started():
+    _start_jobs()
+
+
+def _start_jobs() -> None:
+    for job in _NEEDED:
+        if job in _JOBS:
             continue
+        env_extra = WORKERS[job][1]
         out = Path(tempfile.mkdtemp(prefix=f"epcjax-{job}-"))
         env = {**os.environ, **env_extra}
         log = open(out / "log.txt", "w")
