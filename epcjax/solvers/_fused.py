@@ -269,7 +269,7 @@ def integrate_queue(make: Callable[[object], Loop], problems, n_slots: int) -> R
             leading axis; traced under vmap).
         problems: a pytree of arrays with a leading axis N, in queue order (problems likely to take
             the most steps first: the last ones taken set the tail).
-        n_slots: lanes (static; at most N are used).
+        n_slots: lanes (static; at most N are used; with N, the plain vmapped loop).
 
     Forward only: the lanes' problems are assigned inside the loop, so it is not reverse-mode
     differentiable (`integrate` under vmap is); forward-mode AD (jvp) and vmap work.
@@ -277,6 +277,12 @@ def integrate_queue(make: Callable[[object], Loop], problems, n_slots: int) -> R
     tree = jax.tree_util
     N = tree.tree_leaves(problems)[0].shape[0]
     W = max(1, min(int(n_slots), N))
+    if W == N:  # a lane per problem: the plain vmapped loop (no queue to keep)
+        def alone(p):
+            lp = make(p)
+            return finish(lp, jax.lax.while_loop(lp.cond, lp.body, lp.init))
+
+        return jax.vmap(alone)(problems)
 
     def take(idx):
         return tree.tree_map(lambda a: a[jnp.minimum(idx, N - 1)], problems)
@@ -304,7 +310,8 @@ def integrate_queue(make: Callable[[object], Loop], problems, n_slots: int) -> R
 
     idx0 = jnp.arange(W, dtype=jnp.int32)
     slots0 = jax.vmap(refill)(take(idx0))
-    shapes = jax.eval_shape(lambda p, st: finish(make(p), st), take(jnp.int32(0)), tree.tree_map(lambda a: a[0], slots0))
+    one = tree.tree_map(lambda a: a[0], slots0)
+    shapes = jax.eval_shape(lambda p, st: finish(make(p), st), take(jnp.int32(0)), one)
     out0 = tree.tree_map(lambda s: jnp.zeros((N,) + s.shape, s.dtype), shapes)
     q = jax.lax.while_loop(lambda q: jnp.any(q[0] < N), body, (idx0, slots0, jnp.asarray(W, jnp.int32), out0))
     return q[3]

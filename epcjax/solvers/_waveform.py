@@ -122,7 +122,8 @@ def split_interval(
         sweeps: waveform-relaxation sweeps (static, >= 1).
         queue: ``None`` (default), or under `jax.vmap` over B lanes: the B n_valves valve blocks
             run on one work queue of ceil(``queue`` B) lanes and the B chamber blocks on one of
-            ceil(``queue`` B / n_valves) lanes, each lane taking the next block as soon as its own is
+            ceil(``queue`` B / n_valves) lanes (at least 16 each: narrower queues lose on the CPU; a
+            queue with a lane per block is the vmapped loop), each lane taking the next block as soon as its own is
             done, instead of vmapped loops that all run until the slowest lane is done (each
             block takes the same steps; results equal to rounding). Forward only: not
             reverse-mode differentiable. Called without vmap: the default path (static).
@@ -190,13 +191,15 @@ def _scales(model: ValveChamberPlant, meters: bool):
     nv_ = model.n_valves
     scale = np.asarray(model.state_scale, dtype=float)
     vscale = jnp.asarray(scale[: 3 * nv_].reshape(nv_, 3))
-    return vscale, jnp.asarray(np.concatenate([scale[3 * nv_ :], np.full(nv_ if meters else 0, 1e-4)]))  # meters as `Metered`
+    cscale = np.concatenate([scale[3 * nv_ :], np.full(nv_ if meters else 0, 1e-4)])  # meters as `Metered`
+    return vscale, jnp.asarray(cscale)
 
 
 def _sweeps(spec: _Spec, model: ValveChamberPlant, y0, solve_valves, solve_chamber):
     """The waveform-relaxation sweeps (module docstring, steps 1-3) and the assembled outputs, for one
     lane (y0 (n,)) or a batch (y0 (B, n)): ``solve_valves(p_ch, held)`` and
-    ``solve_chamber(ys_v, valve_steps)`` solve the blocks. Returns (y1, fine y, result code, chamber steps, valve steps)."""
+    ``solve_chamber(ys_v, valve_steps)`` solve the blocks. Returns (y1, fine y, result code,
+    chamber steps, valve steps)."""
     nvs = 3 * model.n_valves
     ip = model.chamber_pressure_index
     p_ch = jnp.broadcast_to(y0[..., nvs + ip, None], y0.shape[:-1] + (spec.G + 1,))
@@ -265,10 +268,23 @@ def _queued(spec: _Spec, static):
     return split
 
 
+# A queue narrower than this many lanes loses to the vmapped loops on the CPU (its per-iteration
+# overhead dominates): the split interval side by side at 3 envs without the floor 0.5-0.9x; with it,
+# 0.9-1.4x at 16 envs, 1.4-1.7x at 64, 2.2x at 256.
+MIN_QUEUE_LANES = 16
+
+
+def _lanes(wanted: float) -> int:
+    """A queue's lanes: ceil(``wanted``), at least `MIN_QUEUE_LANES` (`_fused.integrate_queue` runs
+    the plain vmapped loop once that is every block)."""
+    return max(math.ceil(wanted), MIN_QUEUE_LANES)
+
+
 def _batch(spec: _Spec, model_of, on, t_off, y0, Ts):
     """A batch of B lanes (leading axes B; ``model_of(lane)`` the lane's model): the B n_valves valve
     blocks on one queue of ceil(``spec.queue`` B) lanes, then the B chamber blocks on one of
-    ceil(``spec.queue`` B / n_valves) lanes (`_fused.integrate_queue`). Each block takes the
+    ceil(``spec.queue`` B / n_valves) lanes, each at least `MIN_QUEUE_LANES`
+    (`_fused.integrate_queue`). Each block takes the
     steps it takes under `_lane`. Forward only (no reverse-mode AD)."""
     m0 = model_of(0)
     nv_, B = m0.n_valves, y0.shape[0]
@@ -287,11 +303,11 @@ def _batch(spec: _Spec, model_of, on, t_off, y0, Ts):
     def solve_valves(p_ch, held):
         def make(p):
             b, k = p["lane"], p["k"]
-            rhs, zs0, jumps = _valve_problem(model_of(b), k, yv0[b, k], vscale[k], on[b, k], t_off[b, k], switches[b, k],
-                                             p_ch[b], held, tgs[b])  # fmt: skip
+            rhs, zs0, jumps = _valve_problem(model_of(b), k, yv0[b, k], vscale[k], on[b, k], t_off[b, k],
+                                             switches[b, k], p_ch[b], held, tgs[b])  # fmt: skip
             return _fused.loop(rhs, zs0, tgs[b, 0], tgs[b, -1], tgs[b], jumps, autonomous=held, **opts)
 
-        res = _fused.integrate_queue(make, vprob, math.ceil(spec.queue * B))
+        res = _fused.integrate_queue(make, vprob, _lanes(spec.queue * B))
         res = jax.tree_util.tree_map(lambda a: a[unorder].reshape((B, nv_) + a.shape[1:]), res)
         return res.ys * vscale[None, :, None, :], res.z_final * vscale, res.num_steps, res.result
 
@@ -306,7 +322,7 @@ def _batch(spec: _Spec, model_of, on, t_off, y0, Ts):
             return _fused.loop(rhs, zs0, tgs[b, 0], tgs[b, -1], tgs[b], None, autonomous=False, sparsity=sparsity,
                                **opts)  # fmt: skip
 
-        res = _fused.integrate_queue(make, dict(lane=corder), math.ceil(spec.queue * B / nv_))
+        res = _fused.integrate_queue(make, dict(lane=corder), _lanes(spec.queue * B / nv_))
         res = jax.tree_util.tree_map(lambda a: a[jnp.argsort(corder)], res)
         return res.ys * cscale, res.z_final * cscale, res.num_steps, res.result
 

@@ -189,7 +189,7 @@ def test_clip_action_on_both_modes(mode):
 
 
 @pytest.mark.slow
-def test_m0_vector_equals_single_envs_and_a_failing_lane_truncates_alone():
+def test_m0_vector_equals_single_envs_and_a_failing_lane_truncates_alone(monkeypatch):
     """M0 (the split scheme, the env's default): three vmapped envs equal three single envs step
     for step; then a plant the solver cannot integrate (V_d = NaN) put into lane 1 only truncates
     lane 1 with ``info["failure"]``, every lane's observation and reward stay finite, and lanes 0
@@ -197,6 +197,11 @@ def test_m0_vector_equals_single_envs_and_a_failing_lane_truncates_alone():
     vector env runs the split scheme's blocks on work queues, each block to its own end)."""
     import equinox as eqx
 
+    from epcjax.solvers import _waveform
+
+    # real queues at 3 envs (12 valve blocks on 3 queue lanes, 3 chamber blocks on 1), not the
+    # vmapped loops that the 16-lane floor gives a batch this small
+    monkeypatch.setattr(_waveform, "MIN_QUEUE_LANES", 1)
     kw = dict(model="m0", action="discrete", episode_steps=50)  # the single env compiled by test_check_env
     seeds = [5, 6, 7]
     venv = ClutchVectorEnv(num_envs=3, autoreset_mode="same_step", **kw)

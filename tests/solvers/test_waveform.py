@@ -190,15 +190,21 @@ def test_reverse_mode_gradient_matches_finite_differences(intervals, split_fn):
     np.testing.assert_allclose(g_rev[:, 13], g_fd, rtol=2e-3)  # measured 2.3e-4
 
 
-def test_the_queue_under_vmap_takes_each_lanes_own_steps(models, intervals, split_fn):
+def test_the_queue_under_vmap_takes_each_lanes_own_steps(models, intervals, split_fn, monkeypatch):
     """``queue=``: under vmap the valve and chamber blocks run on work queues (each queue lane
     takes the next block when its own is done). Every block must take exactly the steps it takes
     in the vmapped loops of the default path, so the results agree to rounding: per-lane plants
     (a batched model, as the env runs it), the second interval (valves mid-transient), n_sub = 5,
-    two sweeps (one sweep, the env's: tests/envs/test_vector.py); a lane with a plant the solver cannot integrate fails alone; called without vmap
-    it is the default path (the same steps; traced apart, so equal to rounding)."""
+    two sweeps (one sweep, the env's: tests/envs/test_vector.py); a lane with a plant the solver
+    cannot integrate fails alone; called without vmap it is the default path (the same steps;
+    traced apart, so equal to rounding)."""
     import equinox as eqx
 
+    from epcjax.solvers import _waveform
+
+    # real queues at this batch (8 lanes: 32 valve blocks on 8 queue lanes, 8 chamber blocks on 2),
+    # not what the 16-lane floor gives a batch this small (16 valve lanes, the vmapped chamber loop)
+    monkeypatch.setattr(_waveform, "MIN_QUEUE_LANES", 1)
     m0 = models["m0"]
     y0, on, t_off = (jnp.asarray(a) for a in intervals[1])
     y = _with_meters(y0)
@@ -234,3 +240,9 @@ def test_the_queue_refuses_a_bad_lane_count(models, intervals, queue):
     y0, on, t_off = intervals[0]
     with pytest.raises(ValueError, match="queue must be None or a number of lanes"):
         split_interval(models["m0"], on[0], t_off[0], y0[0], TS, config=_cfg(1e-4), queue=queue)
+
+
+def test_a_queue_has_at_least_16_lanes():
+    from epcjax.solvers._waveform import _lanes
+
+    assert (_lanes(3.0), _lanes(16.0), _lanes(100.2), _lanes(256)) == (16, 16, 101, 256)
