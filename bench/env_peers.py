@@ -238,8 +238,7 @@ def main(argv=None) -> dict:
         vals = rates[key]
         ratios = [v / c for v, c in zip(vals, rates[base])]
         rows.append({"run": key, "kind": kind, "batch": n, "tol": tol, "env_steps_per_s": statistics.median(vals),
-                     "queue": getattr(getattr(obj, "unwrapped", obj), "core", None) is not None
-                              and obj.unwrapped.core.queue is not None,
+                     "queue": kind == "vec" and obj.unwrapped.core.queue is not None,
                      "rates": vals, "ratio_vs_cvodes": statistics.median(ratios), "ratios": ratios,
                      "x_pst_max_um": acc["x_pst_max_um"][_accuracy_key(kind, tol)],
                      "p_ch_max_pa": acc["p_ch_max_pa"][_accuracy_key(kind, tol)]})  # fmt: skip

@@ -28,7 +28,7 @@ from epcjax.inputs import DutySchedule, MassFlowSchedule
 from epcjax.models import Metered, make_model
 from epcjax.params import Params, default_params
 from epcjax.smoothing import DEFAULT, Smoothing
-from epcjax.solvers import rk4_interval, split_interval
+from epcjax.solvers import check_queue, rk4_interval, split_interval
 
 from .actions import ActionCoding, Context, Decoded, actions_of, as_coding
 from .base import Environment
@@ -119,12 +119,9 @@ class ClutchCore(Environment):
             raise ValueError(f"integrator='split' splits M0's valve blocks off and is for M0 only, got model {self.model!r}")
         if self.n_sub < 1:
             raise ValueError(f"n_sub must be >= 1, got {self.n_sub}")
-        if self.queue is not None:
-            q = self.queue
-            if isinstance(q, bool) or not isinstance(q, (int, float, np.integer, np.floating)) or not 0 < q < np.inf:
-                raise ValueError(f"queue must be None or a number of lanes per env > 0, got {q!r}")
-            if self.integrator_kind != "split":
-                raise ValueError(f"queue is for the split integrator (M0), not {self.integrator_kind!r} ({self.model.upper()})")
+        check_queue(self.queue, per="env")
+        if self.queue is not None and self.integrator_kind != "split":
+            raise ValueError(f"queue is for the split integrator (M0), not {self.integrator_kind!r} ({self.model.upper()})")
         if self.rk4_substeps < 1:
             raise ValueError(f"rk4_substeps must be >= 1, got {self.rk4_substeps}")
         if self.integrator_kind == "rk4" and self.rk4_substeps % self.n_sub != 0:

@@ -242,6 +242,6 @@ def train_apg(model: str = "m2", out_dir=None, iterations: int = 200, batch: int
               "skipped_updates": skipped}  # fmt: skip
     if out is not None:
         (out / "train.json").write_text(dumps({k: v for k, v in result.items() if "policy" not in k}, indent=2,
-                                                   default=str))  # fmt: skip
+                                              default=str))  # fmt: skip
     return result
 

@@ -130,7 +130,7 @@ def train_ppo(env_id: str = "epcjax/ClutchM1-v0", out_dir=None, total_timesteps:
               "final_return": log[-1]["eval_return_mean"], "best_return": best}  # fmt: skip
     if out is not None:
         (out / "train.json").write_text(dumps({k: v for k, v in result.items() if k != "policy"}, indent=2,
-                                                   default=str))  # fmt: skip
+                                              default=str))  # fmt: skip
     return result
 
 

@@ -38,4 +38,5 @@ from ._solve import solve as solve
 from ._trajectory import SolveError as SolveError
 from ._trajectory import Trajectory as Trajectory
 from ._trajectory import result_message as result_message
+from ._waveform import check_queue as check_queue
 from ._waveform import split_interval as split_interval

@@ -77,7 +77,11 @@ def integrate(step_rhs: Callable, z0, t0, t1, ts, jumps, *, kind: str = "lax", c
     ``None``: all ``max_steps`` (nothing is recomputed; memory ``max_steps`` carries, allocated
     only under reverse-mode AD), else at most this many (the backward pass recomputes steps from
     them; `quantise` keeps the replay on the forward steps)."""
-    lp = loop(step_rhs, z0, t0, t1, ts, jumps, kind=kind, **kw)
+    return run(loop(step_rhs, z0, t0, t1, ts, jumps, kind=kind, **kw), kind, checkpoints)
+
+
+def run(lp: Loop, kind: str = "lax", checkpoints: int | None = None) -> Result:
+    """Run a `Loop` to its end as one while loop of ``kind`` (`integrate`'s ``checkpoints``)."""
     # every step kept (checkpoints == max_steps) is equinox's special case without recomputation
     # and without the treeverse bookkeeping: a reverse gradient in less than half the time of
     # equinox's default sqrt(2 max_steps) checkpoints (bench/gradients.py)
@@ -278,11 +282,7 @@ def integrate_queue(make: Callable[[object], Loop], problems, n_slots: int) -> R
     N = tree.tree_leaves(problems)[0].shape[0]
     W = max(1, min(int(n_slots), N))
     if W == N:  # a lane per problem: the plain vmapped loop (no queue to keep)
-        def alone(p):
-            lp = make(p)
-            return finish(lp, jax.lax.while_loop(lp.cond, lp.body, lp.init))
-
-        return jax.vmap(alone)(problems)
+        return jax.vmap(lambda p: run(make(p)))(problems)
 
     def take(idx):
         return tree.tree_map(lambda a: a[jnp.minimum(idx, N - 1)], problems)

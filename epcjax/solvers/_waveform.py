@@ -122,11 +122,12 @@ def split_interval(
         sweeps: waveform-relaxation sweeps (static, >= 1).
         queue: ``None`` (default), or under `jax.vmap` over B lanes: the B n_valves valve blocks
             run on one work queue of ceil(``queue`` B) lanes and the B chamber blocks on one of
-            ceil(``queue`` B / n_valves) lanes (at least 16 each: narrower queues lose on the CPU; a
-            queue with a lane per block is the vmapped loop), each lane taking the next block as soon as its own is
-            done, instead of vmapped loops that all run until the slowest lane is done (each
-            block takes the same steps; results equal to rounding). Forward only: not
-            reverse-mode differentiable. Called without vmap: the default path (static).
+            ceil(``queue`` B / n_valves) lanes (at least 16 each: narrower queues lose on the
+            CPU; a queue with a lane per block is the vmapped loop), each lane taking the next
+            block as soon as its own is done, instead of vmapped loops that all run until the
+            slowest lane is done (each block takes the same steps; results equal to rounding).
+            Forward only: not reverse-mode differentiable. Called without vmap: the default
+            path (static).
 
     Returns:
         ``(y1, fine)``: the state at Ts and dict(y (n_sub, n), result (a `RESULTS` item: success,
@@ -148,9 +149,7 @@ def split_interval(
         raise ValueError(f"sweeps must be >= 1, got {sweeps}")
     if n_sub < 1:
         raise ValueError(f"n_sub must be >= 1, got {n_sub}")
-    if queue is not None and (isinstance(queue, bool) or not isinstance(queue, (int, float, np.integer, np.floating))
-                              or not 0 < queue < np.inf):  # fmt: skip
-        raise ValueError(f"queue must be None or a number of lanes per batch lane > 0, got {queue!r}")
+    check_queue(queue, per="batch lane")
     model = model.for_fast_loop()
     nv_, n = model.n_valves, model.n_states
     n_m = nv_ if meters else 0
@@ -172,6 +171,14 @@ def split_interval(
     y1, fine_y, result, nc, nv = out
     return y1, dict(y=fine_y, result=from_code(result), result_code=result, num_steps=nc + jnp.max(nv, axis=-1),
                     valve_steps=nv, chamber_steps=nc)  # fmt: skip
+
+
+def check_queue(queue, per: str) -> None:
+    """Raise ValueError unless ``queue`` (`split_interval`'s) is None or a finite number > 0 (not
+    a bool); ``per`` names what one unit of it is per (the message)."""
+    number = isinstance(queue, (int, float, np.integer, np.floating)) and not isinstance(queue, bool)
+    if queue is not None and not (number and 0 < queue < np.inf):
+        raise ValueError(f"queue must be None or a number of lanes per {per} > 0, got {queue!r}")
 
 
 class _Spec(NamedTuple):
@@ -284,8 +291,8 @@ def _batch(spec: _Spec, model_of, on, t_off, y0, Ts):
     """A batch of B lanes (leading axes B; ``model_of(lane)`` the lane's model): the B n_valves valve
     blocks on one queue of ceil(``spec.queue`` B) lanes, then the B chamber blocks on one of
     ceil(``spec.queue`` B / n_valves) lanes, each at least `MIN_QUEUE_LANES`
-    (`_fused.integrate_queue`). Each block takes the
-    steps it takes under `_lane`. Forward only (no reverse-mode AD)."""
+    (`_fused.integrate_queue`). Each block takes the steps it takes under `_lane`. Forward only
+    (no reverse-mode AD)."""
     m0 = model_of(0)
     nv_, B = m0.n_valves, y0.shape[0]
     vscale, cscale = _scales(m0, spec.meters)

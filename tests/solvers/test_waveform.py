@@ -190,7 +190,7 @@ def test_reverse_mode_gradient_matches_finite_differences(intervals, split_fn):
     np.testing.assert_allclose(g_rev[:, 13], g_fd, rtol=2e-3)  # measured 2.3e-4
 
 
-def test_the_queue_under_vmap_takes_each_lanes_own_steps(models, intervals, split_fn, monkeypatch):
+def test_the_queue_under_vmap_takes_each_lanes_own_steps(models, intervals, monkeypatch):
     """``queue=``: under vmap the valve and chamber blocks run on work queues (each queue lane
     takes the next block when its own is done). Every block must take exactly the steps it takes
     in the vmapped loops of the default path, so the results agree to rounding: per-lane plants
@@ -212,24 +212,23 @@ def test_the_queue_under_vmap_takes_each_lanes_own_steps(models, intervals, spli
     V_d = m0.params.chamber.V_d * (1.0 + 0.1 * jnp.linspace(-1, 1, LANES))
     V_d = V_d.at[5].set(jnp.nan)  # lane 5: a plant the solver cannot integrate
 
-    def run(queue, sweeps):
+    def run(queue):  # two sweeps: the valve blocks also see p_ch(t) from the chamber (one: the vector env's test)
         def one(V, y, on, t_off):
             m = eqx.tree_at(lambda m: m.params.chamber.V_d, m0, V)
-            return split_interval(m, on, t_off, y, TS, config=cfg, n_sub=N_SUB, meters=True, sweeps=sweeps, queue=queue)
+            return split_interval(m, on, t_off, y, TS, config=cfg, n_sub=N_SUB, meters=True, sweeps=2, queue=queue)
 
         return jax.jit(jax.vmap(one))(V_d, y, on, t_off)
 
-    for sweeps in (2,):  # two sweeps: the valve blocks also see p_ch(t) from the chamber (one: the vector env's test)
-        (y1_q, f_q), (y1_p, f_p) = run(1.0, sweeps), run(None, sweeps)
-        for key in ("valve_steps", "chamber_steps", "num_steps", "result_code"):
-            np.testing.assert_array_equal(np.asarray(f_q[key]), np.asarray(f_p[key]), err_msg=f"{key}, {sweeps} sweeps")
-        codes = np.asarray(f_q["result_code"])
-        assert codes[5] != 0 and np.all(np.delete(codes, 5) == 0)  # the failure stays in its lane
-        ok = np.arange(LANES) != 5
-        scale = np.concatenate([np.asarray(epcjax.M0.state_scale), np.full(4, 1e-4)])
-        assert np.max(np.abs(np.asarray(y1_q - y1_p))[ok] / scale) < 1e-8  # rounding (measured 1e-9)
-        assert np.max(np.abs(np.asarray(f_q["y"] - f_p["y"]))[ok] / scale) < 1e-8
-        assert len(set(np.asarray(f_p["valve_steps"])[ok].ravel().tolist())) > 3  # the blocks take different steps
+    (y1_q, f_q), (y1_p, f_p) = run(1.0), run(None)
+    for key in ("valve_steps", "chamber_steps", "num_steps", "result_code"):
+        np.testing.assert_array_equal(np.asarray(f_q[key]), np.asarray(f_p[key]), err_msg=key)
+    codes = np.asarray(f_q["result_code"])
+    assert codes[5] != 0 and np.all(np.delete(codes, 5) == 0)  # the failure stays in its lane
+    ok = np.arange(LANES) != 5
+    scale = np.concatenate([np.asarray(epcjax.M0.state_scale), np.full(4, 1e-4)])
+    assert np.max(np.abs(np.asarray(y1_q - y1_p))[ok] / scale) < 1e-8  # rounding (measured 1e-9)
+    assert np.max(np.abs(np.asarray(f_q["y"] - f_p["y"]))[ok] / scale) < 1e-8
+    assert len(set(np.asarray(f_p["valve_steps"])[ok].ravel().tolist())) > 3  # the blocks take different steps
     alone = [split_interval(m0, on[0], t_off[0], y[0], TS, config=cfg, meters=True, queue=q) for q in (1.0, None)]
     np.testing.assert_array_equal(np.asarray(alone[0][1]["valve_steps"]), np.asarray(alone[1][1]["valve_steps"]))
     np.testing.assert_allclose(np.asarray(alone[0][0]), np.asarray(alone[1][0]), rtol=1e-10, atol=0)  # measured 3e-11
