@@ -23,11 +23,13 @@ bench/results/env_peers.{json,md}.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import statistics
 import time
 
 import numpy as np
 
+import _wp
 import peers
 from _common import machine, write
 
@@ -106,19 +108,20 @@ def accuracy(n_steps: int, seeds: list[int], cvodes_tols: list[float], env_tols:
             "p_ch_range_bar": [float(rg[:, 2].min() / 1e5), float(rg[:, 3].max() / 1e5)]}  # fmt: skip
 
 
-def parts(n: int, seed: int, rounds: int = 5) -> dict:
+def parts(n: int, seed: int, rounds: int = 7) -> dict:
     """Where a make_vec step's time goes at batch ``n``: the whole vector step (the split scheme on
     its work queues, the env's default) against the split interval alone (vmapped over the same
     states, duties and per-lane plant parameters, as the env runs it) on the work queues and with
     the vmapped loops (``queue=None``, each loop running until its slowest lane is done), the
-    latter also with one plant shared by every lane (the cost of the per-lane parameters); and
-    the solver steps per lane of the valve and chamber blocks (the same on both paths)."""
+    latter also with one plant shared by every lane (the cost of the per-lane parameters); the
+    step without its plant interval; the valve and the chamber queue apart; and the solver steps
+    per lane of the valve and chamber blocks (the same on both paths)."""
     import jax
     import jax.numpy as jnp
 
     from envs.actions import pwm_command
-    from envs.vector import ClutchVectorEnv
-    from epcjax.solvers import split_interval
+    from envs.vector import ClutchVectorEnv, vector_step
+    from epcjax.solvers import _waveform, split_interval
 
     rng = np.random.default_rng(seed)
     env = ClutchVectorEnv(num_envs=n, model="m0")
@@ -147,26 +150,56 @@ def parts(n: int, seed: int, rounds: int = 5) -> dict:
     for f in (split_own, split_queue):
         jax.block_until_ready(f(state.plant, state.y, cmd.on, cmd.t_off))
 
-    def median_time(fn):
-        ts = []
-        for _ in range(rounds):
-            t = time.perf_counter()
-            jax.block_until_ready(fn())
-            ts.append(time.perf_counter() - t)
-        return statistics.median(ts)
-
     def env_step():
         env._state = state
         return env.step(acts)[0]
 
-    t_env = median_time(env_step)
-    t_queue = median_time(lambda: split_queue(state.plant, state.y, cmd.on, cmd.t_off))
-    t_split = median_time(lambda: split_own(state.plant, state.y, cmd.on, cmd.t_off))
-    t_one = median_time(lambda: split(state.y, cmd.on, cmd.t_off))
+    # everything of the step but the plant interval: the same jitted vector step of a core whose
+    # interval leaves the state as it is (decode, sensor, reward, observation, auto-reset, transfer)
+    class NoInterval(type(env.core)):
+        def _advance(self, metered, inputs, cmd, y, t0, params):
+            return y, jnp.int32(0), jnp.int32(0), y[None]
+
+    rest = vector_step(NoInterval(**{f.name: getattr(env.core, f.name) for f in dataclasses.fields(env.core)}))
+    hold = np.zeros(n, bool)
+    actions = env._actions(acts)
+    jax.block_until_ready(rest(env._keys, state, actions, env.params, hold))
+    # the split interval's two queues timed apart (a profile of `_waveform._batch`'s halves)
+    spec = _waveform.interval_spec(env.params.config, 1, True, _waveform.GRID, 1, env.core.queue)
+    Ts = jnp.full(n, peers.TS)
+    tgs = Ts[:, None] * jnp.arange(spec.G + 1) / spec.G
+
+    def model_of(plant_p):
+        return lambda b: env.core.plant_model(jax.tree_util.tree_map(lambda x: x[b], plant_p),
+                                              env.params.smoothing).for_fast_loop()  # fmt: skip
+
+    @jax.jit
+    def valves(plant_p, y, on, t_off):
+        p_ch = jnp.broadcast_to(y[:, 3 * plant.n_valves + plant.chamber_pressure_index, None], tgs.shape)
+        return _waveform.valve_queue(spec, model_of(plant_p), on, t_off, y, Ts, tgs, p_ch, True)
+
+    chamber = jax.jit(lambda plant_p, y, ys_v, nv: _waveform.chamber_queue(spec, model_of(plant_p), y, tgs, ys_v, nv))
+    ys_v, _, nv, _ = jax.block_until_ready(valves(state.plant, state.y, cmd.on, cmd.t_off))
+    jax.block_until_ready(chamber(state.plant, state.y, ys_v, nv))
+
+    # round-robin (one call of each per round), so that the machine's load affects every part alike
+    tm = _wp.interleaved({
+        "env": env_step,
+        "rest": lambda: jax.block_until_ready(rest(env._keys, state, actions, env.params, hold)),
+        "queue": lambda: jax.block_until_ready(split_queue(state.plant, state.y, cmd.on, cmd.t_off)),
+        "valves": lambda: jax.block_until_ready(valves(state.plant, state.y, cmd.on, cmd.t_off)),
+        "chamber": lambda: jax.block_until_ready(chamber(state.plant, state.y, ys_v, nv)),
+        "split": lambda: jax.block_until_ready(split_own(state.plant, state.y, cmd.on, cmd.t_off)),
+        "one": lambda: jax.block_until_ready(split(state.y, cmd.on, cmd.t_off)),
+    }, rounds=rounds)  # fmt: skip
+    t_env, t_rest, t_queue, t_valves, t_chamber, t_split, t_one = (
+        tm[k]["median_s"] for k in ("env", "rest", "queue", "valves", "chamber", "split", "one"))
     vs, cs = np.asarray(out[1]), np.asarray(out[2])
     return {"batch": n, "queue": env.core.queue, "env_step_s": t_env, "split_queue_s": t_queue,
             "split_share": t_queue / t_env, "split_s": t_split, "queue_speedup": t_split / t_queue,
-            "split_one_plant_s": t_one,
+            "split_one_plant_s": t_one, "rest_s": t_rest, "valve_queue_s": t_valves, "chamber_queue_s": t_chamber,
+            "valve_block_step_us": 1e6 * t_valves / float(vs.sum()),
+            "chamber_block_step_us": 1e6 * t_chamber / float(cs.sum()),
             "valve_steps_mean": float(vs.mean()), "valve_steps_max": int(vs.max()),
             "chamber_steps_mean": float(cs.mean()), "chamber_steps_max": int(cs.max())}  # fmt: skip
 
@@ -312,7 +345,14 @@ def render(p: dict) -> str:
               f"{w['valve_steps_mean']:.1f} on average, {w['valve_steps_max']} for the slowest of {4 * w['batch']} "
               f"({lock_v:.1f}x); chamber blocks {w['chamber_steps_mean']:.1f} / {w['chamber_steps_max']} "
               f"({lock_c:.1f}x): the vmapped loops make every block pay the slowest one's steps, the queues do not.",
-              ""]  # fmt: skip
+              "",
+              f"Per part (each timed alone, round-robin with the others, same states): everything of the step but "
+              f"the plant interval (a core whose interval leaves the state unchanged: decode, sensor, reward, "
+              f"observation, auto-reset, transfer) "
+              f"{w['rest_s'] * 1e3:.1f} ms ({100 * w['rest_s'] / w['env_step_s']:.0f} % of the step); the valve queue "
+              f"{w['valve_queue_s'] * 1e3:.0f} ms, {w['valve_block_step_us']:.2f} us per valve-block step; the chamber "
+              f"queue {w['chamber_queue_s'] * 1e3:.0f} ms, {w['chamber_block_step_us']:.1f} us per chamber-block step "
+              f"(wall time over the steps all blocks of the batch take).", ""]  # fmt: skip
     L += [f"- {k}: {'met' if v else 'NOT met'}" for k, v in p["targets"].items()] + [""]
     return "\n".join(L) + "\n"
 

@@ -32,7 +32,10 @@ def psi(Pi, kappa, sm: Smoothing):
     w = sm.w("Pi")
     below_one = 1.0 - ramp(1.0 - Pi, w, edge="above")  # HM: Pi <= 1 (A6)
     Pi_c = smax(below_one, critical_ratio(kappa), w)  # HM5,2 / HM6,2: choked
-    y = 2.0 * kappa / (kappa - 1.0) * (Pi_c ** (2.0 / kappa) - Pi_c ** ((kappa + 1.0) / kappa))
+    # Pi^(2/kappa) - Pi^((kappa+1)/kappa) = q (q - Pi) with q = Pi^(1/kappa): one pow instead of two
+    # (a pow is most of the cost of a chamber right-hand side; equal to rounding)
+    q = Pi_c ** (1.0 / kappa)
+    y = 2.0 * kappa / (kappa - 1.0) * (q * (q - Pi_c))
     return _safe_sqrt(y)
 
 

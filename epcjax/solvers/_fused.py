@@ -257,6 +257,11 @@ def loop(
     return Loop(init, cond, body, max_steps, t1, nts)
 
 
+# `integrate_queue` collects at most ceil(n_slots / COLLECT_FRACTION) finished lanes per iteration:
+# the M0 env's transition at 256 envs 1.07-1.09x collecting every lane (4: 0.99-1.08x, 16: 0.96x)
+COLLECT_FRACTION = 8
+
+
 def integrate_queue(make: Callable[[object], Loop], problems, n_slots: int) -> Result:
     """Integrate N independent problems on ``n_slots`` lanes that take the next problem from a
     queue as soon as theirs is done: each problem's steps are those of `integrate` (the same
@@ -275,6 +280,9 @@ def integrate_queue(make: Callable[[object], Loop], problems, n_slots: int) -> R
             the most steps first: the last ones taken set the tail).
         n_slots: lanes (static; at most N are used; with N, the plain vmapped loop).
 
+    Each iteration stores the results of at most ceil(``n_slots`` / `COLLECT_FRACTION`) lanes
+    whose problem has ended and loads their next problems; a lane beyond that waits an iteration.
+
     Forward only: the lanes' problems are assigned inside the loop, so it is not reverse-mode
     differentiable (`integrate` under vmap is); forward-mode AD (jvp) and vmap work.
     """
@@ -283,6 +291,10 @@ def integrate_queue(make: Callable[[object], Loop], problems, n_slots: int) -> R
     W = max(1, min(int(n_slots), N))
     if W == N:  # a lane per problem: the plain vmapped loop (no queue to keep)
         return jax.vmap(lambda p: run(make(p)))(problems)
+    # At most K finished lanes are collected (their results stored, a new problem loaded) per
+    # iteration, so that an iteration copies K lanes' results and saved outputs, not all W; a lane
+    # that finishes beyond K waits an iteration (on average W / steps-per-problem lanes finish).
+    K = max(1, -(-W // COLLECT_FRACTION))
 
     def take(idx):
         return tree.tree_map(lambda a: a[jnp.minimum(idx, N - 1)], problems)
@@ -291,22 +303,28 @@ def integrate_queue(make: Callable[[object], Loop], problems, n_slots: int) -> R
         lp = make(p)
         live = lp.cond(st)
         new = tree.tree_map(lambda a, b: jnp.where(live, a, b), lp.body(st), st)
-        return new, lp.cond(new), finish(lp, new)
-
-    def refill(p):
-        return make(p).init
+        return new, lp.cond(new)
 
     def body(q):
         idx, slots, nxt, out = q
-        slots, live, res = jax.vmap(step)(take(idx), slots)
-        done = ~live & (idx < N)
-        out = tree.tree_map(lambda o, r: o.at[jnp.where(done, idx, N)].set(r, mode="drop"), out, res)
-        new = nxt + jnp.cumsum(done, dtype=nxt.dtype) - 1
-        fill = done & (new < N)
-        idx = jnp.where(done, jnp.where(fill, new, N), idx).astype(idx.dtype)
-        fresh = jax.vmap(refill)(take(idx))
-        slots = tree.tree_map(lambda f, s: jnp.where(fill.reshape((-1,) + (1,) * (f.ndim - 1)), f, s), fresh, slots)
-        return idx, slots, nxt + jnp.sum(done, dtype=nxt.dtype), out
+        slots, live = jax.vmap(step)(take(idx), slots)
+        done = ~live & (idx < N)  # holds a problem that has ended (this iteration or waiting)
+        (pick,) = jnp.nonzero(done, size=K, fill_value=W)
+        picked = pick < W
+        at = jnp.minimum(pick, W - 1)
+        mine = idx[at]
+        res = jax.vmap(lambda p, st: finish(make(p), st))(take(mine), tree.tree_map(lambda a: a[at], slots))
+        out = tree.tree_map(lambda o, r: o.at[jnp.where(picked, mine, N)].set(r, mode="drop"), out, res)
+        new = nxt + jnp.cumsum(picked, dtype=nxt.dtype) - 1
+        fill = picked & (new < N)
+        nxt_idx = jnp.where(fill, new, N).astype(idx.dtype)
+        idx = idx.at[jnp.where(picked, pick, W)].set(nxt_idx, mode="drop")
+        fresh = jax.vmap(refill)(take(nxt_idx))
+        slots = tree.tree_map(lambda s, f: s.at[jnp.where(fill, pick, W)].set(f, mode="drop"), slots, fresh)
+        return idx, slots, nxt + jnp.sum(picked, dtype=nxt.dtype), out
+
+    def refill(p):
+        return make(p).init
 
     idx0 = jnp.arange(W, dtype=jnp.int32)
     slots0 = jax.vmap(refill)(take(idx0))

@@ -157,11 +157,7 @@ def split_interval(
     if y0.shape != (n + n_m,):
         raise ValueError(f"y0 must have shape ({n + n_m},) ({model.name.upper()}{f' + {n_m} meters' if meters else ''}), "
                          f"got {y0.shape}")  # fmt: skip
-    kind = "lax" if config.adjoint == "forward" else "checkpointed"
-    opts = dict(rtol=config.rtol, atol=config.atol, dt0=config.dt0, pcoeff=config.pcoeff, icoeff=config.icoeff,
-                max_steps=config.max_steps, kind=kind, solver=config.solver, control=config.step_control)  # fmt: skip
-    spec = _Spec(G=grid_intervals(n_sub, grid), n_sub=n_sub, meters=meters, sweeps=sweeps, opts=opts,
-                 checkpoints=config.checkpoints, queue=queue)  # fmt: skip
+    spec = interval_spec(config, n_sub, meters, grid, sweeps, queue)
     args = (jnp.asarray(on, float), jnp.asarray(t_off, float), y0, jnp.asarray(Ts, float))
     if queue is None:
         out = _lane(spec, model, *args)
@@ -191,6 +187,16 @@ class _Spec(NamedTuple):
     opts: dict
     checkpoints: int | None
     queue: float | None
+
+
+def interval_spec(config: SolverConfig, n_sub: int, meters: bool, grid: int, sweeps: int,
+                  queue: float | None) -> _Spec:
+    """`split_interval`'s static settings (its arguments, checked)."""
+    kind = "lax" if config.adjoint == "forward" else "checkpointed"
+    opts = dict(rtol=config.rtol, atol=config.atol, dt0=config.dt0, pcoeff=config.pcoeff, icoeff=config.icoeff,
+                max_steps=config.max_steps, kind=kind, solver=config.solver, control=config.step_control)  # fmt: skip
+    return _Spec(G=grid_intervals(n_sub, grid), n_sub=n_sub, meters=meters, sweeps=sweeps, opts=opts,
+                 checkpoints=config.checkpoints, queue=queue)  # fmt: skip
 
 
 def _scales(model: ValveChamberPlant, meters: bool):
@@ -294,46 +300,54 @@ def _batch(spec: _Spec, model_of, on, t_off, y0, Ts):
     (`_fused.integrate_queue`). Each block takes the steps it takes under `_lane`. Forward only
     (no reverse-mode AD)."""
     m0 = model_of(0)
+    tgs = Ts[:, None] * jnp.arange(spec.G + 1) / spec.G  # (B, G+1)
+    return _sweeps(spec, m0, y0, lambda p_ch, held: valve_queue(spec, model_of, on, t_off, y0, Ts, tgs, p_ch, held),
+                   lambda ys_v, valve_steps: chamber_queue(spec, model_of, y0, tgs, ys_v, valve_steps))  # fmt: skip
+
+
+def valve_queue(spec: _Spec, model_of, on, t_off, y0, Ts, tgs, p_ch, held: bool):
+    """Step 1 of the module docstring for a batch (`_batch`'s arguments, ``tgs`` (B, G+1) the grids,
+    ``p_ch`` (B, G+1) [Pa]): the valve blocks on their queue, the valves switched on first (they take
+    ~2x the steps of the others). Returns ys (B, n_valves, G+1, 3), final states, steps, codes."""
+    m0 = model_of(0)
     nv_, B = m0.n_valves, y0.shape[0]
-    vscale, cscale = _scales(m0, spec.meters)
-    G = spec.G
-    tgs = Ts[:, None] * jnp.arange(G + 1) / G  # (B, G+1)
+    vscale = _scales(m0, spec.meters)[0]
     on = on > 0.5
     switches = on & (t_off < Ts[:, None])
     yv0 = y0[:, : 3 * nv_].reshape(B, nv_, 3)
-    opts = spec.opts
-    # queue order: the valves switched on first (they take ~2x the steps of the others)
     order = jnp.argsort(-on.reshape(-1).astype(jnp.int32), stable=True)
     vprob = dict(lane=jnp.repeat(jnp.arange(B), nv_)[order], k=jnp.tile(jnp.arange(nv_), B)[order])
-    unorder = jnp.argsort(order)
 
-    def solve_valves(p_ch, held):
-        def make(p):
-            b, k = p["lane"], p["k"]
-            rhs, zs0, jumps = _valve_problem(model_of(b), k, yv0[b, k], vscale[k], on[b, k], t_off[b, k],
-                                             switches[b, k], p_ch[b], held, tgs[b])  # fmt: skip
-            return _fused.loop(rhs, zs0, tgs[b, 0], tgs[b, -1], tgs[b], jumps, autonomous=held, **opts)
+    def make(p):
+        b, k = p["lane"], p["k"]
+        rhs, zs0, jumps = _valve_problem(model_of(b), k, yv0[b, k], vscale[k], on[b, k], t_off[b, k],
+                                         switches[b, k], p_ch[b], held, tgs[b])  # fmt: skip
+        return _fused.loop(rhs, zs0, tgs[b, 0], tgs[b, -1], tgs[b], jumps, autonomous=held, **spec.opts)
 
-        res = _fused.integrate_queue(make, vprob, _lanes(spec.queue * B))
-        res = jax.tree_util.tree_map(lambda a: a[unorder].reshape((B, nv_) + a.shape[1:]), res)
-        return res.ys * vscale[None, :, None, :], res.z_final * vscale, res.num_steps, res.result
+    res = _fused.integrate_queue(make, vprob, _lanes(spec.queue * B))
+    res = jax.tree_util.tree_map(lambda a: a[jnp.argsort(order)].reshape((B, nv_) + a.shape[1:]), res)
+    return res.ys * vscale[None, :, None, :], res.z_final * vscale, res.num_steps, res.result
 
-    def solve_chamber(ys_v, valve_steps):
-        # queue order: the lanes whose valves took the most steps first
-        corder = jnp.argsort(-jnp.sum(valve_steps, axis=-1), stable=True)
 
-        def make(p):
-            b = p["lane"]
-            rhs, zs0, sparsity = _chamber_problem(model_of(b), y0[b, 3 * nv_ :], cscale, ys_v[b, :, :, 2].T,
-                                                  ys_v[b, :, :, 1].T, tgs[b], spec.meters)  # fmt: skip
-            return _fused.loop(rhs, zs0, tgs[b, 0], tgs[b, -1], tgs[b], None, autonomous=False, sparsity=sparsity,
-                               **opts)  # fmt: skip
+def chamber_queue(spec: _Spec, model_of, y0, tgs, ys_v, valve_steps):
+    """Step 2 of the module docstring for a batch: the chamber blocks on their queue, the lanes whose
+    valves took the most steps first, with the strokes of ``ys_v`` (`valve_queue`'s). Returns ys
+    (B, G+1, n_c), final states, steps, codes."""
+    m0 = model_of(0)
+    nv_, B = m0.n_valves, y0.shape[0]
+    cscale = _scales(m0, spec.meters)[1]
+    corder = jnp.argsort(-jnp.sum(valve_steps, axis=-1), stable=True)
 
-        res = _fused.integrate_queue(make, dict(lane=corder), _lanes(spec.queue * B / nv_))
-        res = jax.tree_util.tree_map(lambda a: a[jnp.argsort(corder)], res)
-        return res.ys * cscale, res.z_final * cscale, res.num_steps, res.result
+    def make(p):
+        b = p["lane"]
+        rhs, zs0, sparsity = _chamber_problem(model_of(b), y0[b, 3 * nv_ :], cscale, ys_v[b, :, :, 2].T,
+                                              ys_v[b, :, :, 1].T, tgs[b], spec.meters)  # fmt: skip
+        return _fused.loop(rhs, zs0, tgs[b, 0], tgs[b, -1], tgs[b], None, autonomous=False, sparsity=sparsity,
+                           **spec.opts)  # fmt: skip
 
-    return _sweeps(spec, m0, y0, solve_valves, solve_chamber)
+    res = _fused.integrate_queue(make, dict(lane=corder), _lanes(spec.queue * B / nv_))
+    res = jax.tree_util.tree_map(lambda a: a[jnp.argsort(corder)], res)
+    return res.ys * cscale, res.z_final * cscale, res.num_steps, res.result
 
 
 def _valve_problem(model: ValveChamberPlant, k, z0, vs, on_k, t_off_k, switches_k, p_ch, held: bool, tg):

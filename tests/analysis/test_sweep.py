@@ -19,7 +19,11 @@ def test_sweep_sharded_equals_unsharded(worker):
     assert res["meta_sharded"]["output_devices"] == 2  # the batch really was split
     assert res["meta_single"]["output_devices"] == 1
     np.testing.assert_array_equal(z["codes_sharded"], z["codes_single"])
-    np.testing.assert_array_equal(z["y_sharded"], z["y_single"])  # bit for bit
+    # To rounding, not bit for bit: each device runs the chunk's members 2 at a time, the single
+    # device 4 at a time, and XLA vectorises the two programs differently (at XLA's default
+    # optimisation level the two differ by ~4e-13 relative; a wrong member would differ by the
+    # solver tolerance or more)
+    np.testing.assert_allclose(z["y_sharded"], z["y_single"], rtol=1e-10, atol=0.0)
 
 
 def test_sweep_sharded_in_process_imports_no_dask(worker):

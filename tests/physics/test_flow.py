@@ -40,3 +40,17 @@ def test_orifice_flow_is_finite_with_finite_gradient(p_up, rho_up, p_down):
     elif p_up > 0:
         expect = 2e-6 * np.sqrt(p_up * rho_up) * float(flow.psi(p_down / p_up, 1.4, sm))
         assert float(val) == np.float64(expect) or abs(float(val) - expect) <= 1e-12 * abs(expect)
+
+
+@settings(max_examples=80, deadline=None)
+@given(Pi=st.floats(0.0, 1.2), kappa=st.floats(1.1, 1.67))
+def test_psi_is_the_printed_flow_function(Pi, kappa):
+    """Psi against (2.28)/(2.45) written out in numpy: sqrt(2 kappa/(kappa-1) (Pi^(2/kappa) -
+    Pi^((kappa+1)/kappa))) on [Pi_crit, 1], its maximum below Pi_crit (choked), 0 above 1; hard
+    switches, so no smoothing band is involved."""
+    sm = Smoothing(hard=True)
+    crit = (2.0 / (kappa + 1.0)) ** (kappa / (kappa - 1.0))
+    r = min(max(Pi, crit), 1.0)
+    expect = np.sqrt(max(2.0 * kappa / (kappa - 1.0) * (r ** (2.0 / kappa) - r ** ((kappa + 1.0) / kappa)), 0.0))
+    got = float(flow.psi(jnp.asarray(Pi), kappa, sm))
+    assert abs(got - expect) <= 1e-12 + 1e-10 * expect
