@@ -233,7 +233,7 @@ def render(payload: dict) -> str:
                  f"{b['second_s']:.3f} |")  # fmt: skip
     based = [r for r in payload["entries"] if "base_first_process" in r and "first_process" in r]
     if based:
-        L += ["", f"The first process of {based[0]['base']} (no persistent cache by default there), each run right "
+        L += ["", f"The first process of {based[0]['base']} (with an empty persistent-cache folder), each run right "
               "before this version's:", "", "| entry point | earlier: wait, trace / lower / XLA [s] | this version: "
               "wait, trace / lower / XLA [s] | earlier / this |", "|---|---|---|---|"]  # fmt: skip
         for r in based:
