@@ -402,12 +402,14 @@ def test_filter_jit_compiler_options_fail_safe(monkeypatch):
         FilterJit(lambda m, x: m.k * x + "a")(m, x)
 
 
-def test_the_work_queue_runs_each_problem_as_its_own_loop():
+@pytest.mark.parametrize("n_slots", [5, 24])
+def test_the_work_queue_runs_each_problem_as_its_own_loop(n_slots):
     """`_fused.integrate_queue`: 37 decays dz/dt = -lam z (lam from 1 to 1e4 per second, so from a
-    handful to hundreds of steps) over horizons of their own, on 5 lanes that take the next
-    problem when theirs is done: every problem takes exactly the steps of its own `integrate`
-    loop (vmapped), its samples are that loop's (to rounding: the lanes are vectorised 5 and 37
-    wide) and the closed form to the tolerance."""
+    handful to hundreds of steps) over horizons of their own, on 5 or 24 lanes that take the next
+    problem when theirs is done (1 or 3 lanes collected per iteration, so lanes that end together
+    wait their turn): every problem takes exactly the steps of its own `integrate` loop (vmapped),
+    its samples are that loop's (to rounding: the lanes are vectorised apart) and the closed form
+    to the tolerance."""
     from epcjax.solvers import _fused
 
     n = 37
@@ -419,7 +421,7 @@ def test_the_work_queue_runs_each_problem_as_its_own_loop():
     def args(p):
         return (lambda t0, t1: lambda t, z: -p["lam"] * z), jnp.array([1.0, 2.0]), 0.0, p["t1"], p["ts"], None
 
-    queued = jax.jit(lambda ps: _fused.integrate_queue(lambda p: _fused.loop(*args(p), **kw), ps, 5))(problems)
+    queued = jax.jit(lambda ps: _fused.integrate_queue(lambda p: _fused.loop(*args(p), **kw), ps, n_slots))(problems)
     plain = jax.jit(jax.vmap(lambda p: _fused.integrate(*args(p), **kw)))(problems)
     steps = np.asarray(plain.num_steps)
     assert steps.max() > 5 * steps.min()  # the problems take very different step counts
