@@ -29,7 +29,6 @@ import time
 
 import numpy as np
 
-import _wp
 import peers
 from _common import machine, write
 
@@ -119,6 +118,7 @@ def parts(n: int, seed: int, rounds: int = 7) -> dict:
     import jax
     import jax.numpy as jnp
 
+    import _wp  # imports epcjax: lazily, as main does
     from envs.actions import pwm_command
     from envs.vector import ClutchVectorEnv, vector_step
     from epcjax.solvers import _waveform, split_interval

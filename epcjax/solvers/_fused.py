@@ -291,10 +291,7 @@ def integrate_queue(make: Callable[[object], Loop], problems, n_slots: int) -> R
     W = max(1, min(int(n_slots), N))
     if W == N:  # a lane per problem: the plain vmapped loop (no queue to keep)
         return jax.vmap(lambda p: run(make(p)))(problems)
-    # At most K finished lanes are collected (their results stored, a new problem loaded) per
-    # iteration, so that an iteration copies K lanes' results and saved outputs, not all W; a lane
-    # that finishes beyond K waits an iteration (on average W / steps-per-problem lanes finish).
-    K = max(1, -(-W // COLLECT_FRACTION))
+    K = max(1, -(-W // COLLECT_FRACTION))  # lanes collected per iteration: an iteration copies K lanes' outputs, not W
 
     def take(idx):
         return tree.tree_map(lambda a: a[jnp.minimum(idx, N - 1)], problems)
@@ -304,6 +301,9 @@ def integrate_queue(make: Callable[[object], Loop], problems, n_slots: int) -> R
         live = lp.cond(st)
         new = tree.tree_map(lambda a, b: jnp.where(live, a, b), lp.body(st), st)
         return new, lp.cond(new)
+
+    def refill(p):
+        return make(p).init
 
     def body(q):
         idx, slots, nxt, out = q
@@ -322,9 +322,6 @@ def integrate_queue(make: Callable[[object], Loop], problems, n_slots: int) -> R
         fresh = jax.vmap(refill)(take(nxt_idx))
         slots = tree.tree_map(lambda s, f: s.at[jnp.where(fill, pick, W)].set(f, mode="drop"), slots, fresh)
         return idx, slots, nxt + jnp.sum(picked, dtype=nxt.dtype), out
-
-    def refill(p):
-        return make(p).init
 
     idx0 = jnp.arange(W, dtype=jnp.int32)
     slots0 = jax.vmap(refill)(take(idx0))
