@@ -115,6 +115,7 @@ def parts(n: int, seed: int, rounds: int = 7) -> dict:
     latter also with one plant shared by every lane (the cost of the per-lane parameters); the
     step without its plant interval; the valve and the chamber queue apart; and the solver steps
     per lane of the valve and chamber blocks (the same on both paths)."""
+    import equinox as eqx
     import jax
     import jax.numpy as jnp
 
@@ -169,9 +170,10 @@ def parts(n: int, seed: int, rounds: int = 7) -> dict:
     Ts = jnp.full(n, peers.TS)
     tgs = Ts[:, None] * jnp.arange(spec.G + 1) / spec.G
 
-    def model_of(plant_p):
-        return lambda b: env.core.plant_model(jax.tree_util.tree_map(lambda x: x[b], plant_p),
-                                              env.params.smoothing).for_fast_loop()  # fmt: skip
+    def model_of(plant_p):  # as `split_interval` under vmap: the lanes' fast models built once, outside the queues
+        fast = jax.vmap(lambda p: env.core.plant_model(p, env.params.smoothing).for_fast_loop())(plant_p)
+        dyn, static = eqx.partition(fast, eqx.is_array)
+        return lambda b: eqx.combine(jax.tree_util.tree_map(lambda x: x[b], dyn), static)
 
     @jax.jit
     def valves(plant_p, y, on, t_off):

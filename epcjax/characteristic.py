@@ -157,16 +157,26 @@ class FastPchip(LoadCharacteristic):
     def merged(self) -> bool:
         return self.is_fl2
 
+    def _cell(self, x):
+        """One-hot weights (..., n - 1) of the cell j of x (the interior knots <= x, so x below the
+        table is in cell 0 and above it in the last): a cell's values are then weighted sums,
+        exact (one weight 1, the others 0). Why not an index: under vmap over per-lane tables an
+        index is a gather per lane, which XLA's CPU backend runs element by element; the sums
+        vectorise (the load force 3x cheaper in the M0 chamber right-hand side,
+        docs/performance.md)."""
+        n = self.x_knots.shape[-1]
+        j = jnp.sum(x[..., None] >= self.x_knots[1:-1], axis=-1)  # 0..n-2, no search loop
+        return (j[..., None] == jnp.arange(n - 1)).astype(x.dtype)
+
     def force(self, x):
         x = jnp.asarray(x, dtype=float)
         xk = self.x_knots
-        n = xk.shape[0]
-        j = jnp.clip(jnp.sum(x[..., None] >= xk[1:-1], axis=-1), 0, n - 2)  # cell, no search loop
-        x0 = xk[j]
+        w = self._cell(x)
+        x0, x1 = jnp.sum(w * xk[:-1], axis=-1), jnp.sum(w * xk[1:], axis=-1)
         # no clip of x: jnp.clip's derivative is 1/2 at a tie, which would halve the slope at the
         # end knots; outside the table this branch is finite and not selected
-        s = (x - x0) / (xk[j + 1] - x0)
-        c = self.coef[j]
+        s = (x - x0) / (x1 - x0)
+        c = jnp.sum(w[..., None] * self.coef, axis=-2)
         inner = c[..., 0] + s * (c[..., 1] + s * (c[..., 2] + s * c[..., 3]))
         below = self.f_end[0] + self.s_end[0] * (x - xk[0])
         above = self.f_end[1] + self.s_end[1] * (x - xk[-1])
@@ -175,16 +185,16 @@ class FastPchip(LoadCharacteristic):
     def _antiderivative(self, x):
         """``int_{x_0}^x force(s) ds / scale`` [J], each cell's cubic integrated in closed form."""
         xk, c = self.x_knots, self.coef
-        n = xk.shape[0]
         dx = xk[1:] - xk[:-1]
         # full cells: dx int_0^1 (c0 + c1 s + c2 s^2 + c3 s^3) ds
         cells = dx * (c[:, 0] + c[:, 1] / 2.0 + c[:, 2] / 3.0 + c[:, 3] / 4.0)
         before = jnp.concatenate([jnp.zeros(1, cells.dtype), jnp.cumsum(cells)])  # int up to x_j
-        j = jnp.clip(jnp.sum(x[..., None] >= xk[1:-1], axis=-1), 0, n - 2)
-        s = (x - xk[j]) / dx[j]  # unclipped, as in `force`
-        cj = c[j]
-        part = dx[j] * s * (cj[..., 0] + s * (cj[..., 1] / 2.0 + s * (cj[..., 2] / 3.0 + s * cj[..., 3] / 4.0)))
-        inner = before[j] + part
+        w = self._cell(x)
+        dx_j = jnp.sum(w * dx, axis=-1)
+        s = (x - jnp.sum(w * xk[:-1], axis=-1)) / dx_j  # unclipped, as in `force`
+        cj = jnp.sum(w[..., None] * c, axis=-2)
+        part = dx_j * s * (cj[..., 0] + s * (cj[..., 1] / 2.0 + s * (cj[..., 2] / 3.0 + s * cj[..., 3] / 4.0)))
+        inner = jnp.sum(w * before[:-1], axis=-1) + part
         lo, hi = x - xk[0], x - xk[-1]
         below = lo * (self.f_end[0] + 0.5 * self.s_end[0] * lo)
         above = before[-1] + hi * (self.f_end[1] + 0.5 * self.s_end[1] * hi)

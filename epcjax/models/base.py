@@ -62,11 +62,13 @@ class Sparsity:
             (M0: the four valves), an arrow matrix whose inverse the Rosenbrock solvers can form
             block by block (``linear_solver="arrow"``); sorted, a tuple.
         blocks: (k, b) int, those blocks' state indices (None without a border).
+        quadrature: the states no rate depends on (empty columns, as mass meters), sorted; the
+            Rosenbrock solvers then invert W by blocks (`quadrature_inverse`).
 
     Hashable by value, so it can sit in a static field (e.g. of a solver).
     """
 
-    __slots__ = ("pattern", "color", "border", "blocks")
+    __slots__ = ("pattern", "color", "border", "blocks", "quadrature")
 
     def __init__(self, pattern, color, border=None):
         pattern = np.array(pattern, dtype=bool)
@@ -80,6 +82,7 @@ class Sparsity:
         pattern.setflags(write=False)
         color.setflags(write=False)
         self.pattern, self.color = pattern, color
+        self.quadrature = tuple(int(j) for j in np.flatnonzero(~pattern.any(axis=0)))
         self.border, self.blocks = None, None
         if border is not None:
             self.border = tuple(sorted(int(b) for b in border))

@@ -159,13 +159,16 @@ class M0(ValveChamberPlant, HybridPlant):
         m_ch, p_ch, v_pst, x_pst = y[12], y[13], y[14], y[15]
         V = chamber.volume(x_pst, p.chamber.V_d, p.piston.A_pst)  # (2.23)
         u_term = power_stage.terminal_voltage(md, i, d.U_sup, p.power_stage, sm, self.mode.released)  # (2.43)
-        # Port pressures and upstream densities: load valves p_sup -> p_ch, exhaust p_ch -> p_amb.
+        # Port pressures (load valves p_sup -> p_ch, exhaust p_ch -> p_amb); the load valves upstream density.
         p_in = jnp.stack([d.p_sup, d.p_sup, p_ch, p_ch])
         p_out = jnp.stack([p_ch, p_ch, d.p_amb, d.p_amb])
         rho_sup = d.p_sup / (c.R * d.T_sup)
-        rho_in = jnp.stack([rho_sup, rho_sup, m_ch / V, m_ch / V])
         A = valve.flow_area(x, valves, sm)  # Table 2.4
-        sigma = orifice_flow(valves.alpha * A, p_in, rho_in, p_out, c.kappa, sm)  # (2.67)-(2.68)
+        # sl and bl share the ratio p_ch / p_sup, se and be p_amb / p_ch: the flow per unit of
+        # effective area once per port pair (its pow is most of a chamber right-hand side's cost)
+        flux = orifice_flow(1.0, jnp.stack([d.p_sup, p_ch]), jnp.stack([rho_sup, m_ch / V]), jnp.stack([p_ch, d.p_amb]),
+                            c.kappa, sm)  # fmt: skip
+        sigma = valves.alpha * A * jnp.repeat(flux, 2)  # (2.67)-(2.68)
         return M0Algebraic(valves=valves, i=i, v=v, x=x, m_ch=m_ch, p_ch=p_ch, v_pst=v_pst, x_pst=x_pst,
                            V=V, u_term=u_term, p_in=p_in, p_out=p_out, sigma=sigma)  # fmt: skip
 
@@ -213,7 +216,9 @@ class M0(ValveChamberPlant, HybridPlant):
         """
         p, sm = self.params, self.smoothing
         d = p.disturbances
-        vk = jax.tree_util.tree_map(lambda q: jnp.take(q, k, axis=-1), _four_valves(p))
+        # [sl, bl, se, be]: the small valves' parameters at even k, the big ones' at odd k (a select
+        # of each leaf: with k traced, a stack of all four and a take would be a gather per leaf)
+        vk = jax.tree_util.tree_map(lambda s, b: jnp.where(k % 2 == 0, s, b), p.small, p.big)
         i, v, x = z[0], z[1], z[2]
         released = jnp.take(jnp.broadcast_to(self.mode.released, (4,)), k)
         u_term = power_stage.terminal_voltage(md, i, d.U_sup, p.power_stage, sm, released)  # (2.43)

@@ -299,11 +299,22 @@ def integrate_queue(make: Callable[[object], Loop], problems, n_slots: int) -> R
     def step(p, st):
         lp = make(p)
         live = lp.cond(st)
-        new = tree.tree_map(lambda a, b: jnp.where(live, a, b), lp.body(st), st)
+        new = lp.body(st)
+        # every field but ys selected between the body's and the old state: a done lane's body
+        # writes rows only at and beyond its save_index, which `collect` masks. (Selecting ys too
+        # cost a select and two copies of the whole output buffer per iteration: half of the M0
+        # valve queue's time.)
+        new = tree.tree_map(lambda a, b: jnp.where(live, a, b), new._replace(ys=st.ys), st)._replace(ys=new.ys)
         return new, lp.cond(new)
 
     def refill(p):
         return make(p).init
+
+    def collect(p, st):
+        # rows at and beyond save_index were not reached by this problem (they may hold a previous
+        # problem's samples, or a done lane's discarded trial step): inf, as in a fresh buffer
+        ys = jnp.where(jnp.arange(st.ys.shape[0])[:, None] < st.save_index, st.ys, jnp.inf)
+        return finish(make(p), st._replace(ys=ys))
 
     def body(q):
         idx, slots, nxt, out = q
@@ -313,20 +324,23 @@ def integrate_queue(make: Callable[[object], Loop], problems, n_slots: int) -> R
         picked = pick < W
         at = jnp.minimum(pick, W - 1)
         mine = idx[at]
-        res = jax.vmap(lambda p, st: finish(make(p), st))(take(mine), tree.tree_map(lambda a: a[at], slots))
+        res = jax.vmap(collect)(take(mine), tree.tree_map(lambda a: a[at], slots))
         out = tree.tree_map(lambda o, r: o.at[jnp.where(picked, mine, N)].set(r, mode="drop"), out, res)
         new = nxt + jnp.cumsum(picked, dtype=nxt.dtype) - 1
         fill = picked & (new < N)
         nxt_idx = jnp.where(fill, new, N).astype(idx.dtype)
         idx = idx.at[jnp.where(picked, pick, W)].set(nxt_idx, mode="drop")
-        fresh = jax.vmap(refill)(take(nxt_idx))
-        slots = tree.tree_map(lambda s, f: s.at[jnp.where(fill, pick, W)].set(f, mode="drop"), slots, fresh)
+        # a refilled lane keeps its ys (`collect` masks it): a second writer of the whole output
+        # buffer per iteration would make XLA copy it
+        fresh = jax.vmap(refill)(take(nxt_idx))._replace(ys=None)
+        slots = tree.tree_map(lambda s, f: s.at[jnp.where(fill, pick, W)].set(f, mode="drop"), slots._replace(ys=None),
+                              fresh)._replace(ys=slots.ys)  # fmt: skip
         return idx, slots, nxt + jnp.sum(picked, dtype=nxt.dtype), out
 
     idx0 = jnp.arange(W, dtype=jnp.int32)
     slots0 = jax.vmap(refill)(take(idx0))
     one = tree.tree_map(lambda a: a[0], slots0)
-    shapes = jax.eval_shape(lambda p, st: finish(make(p), st), take(jnp.int32(0)), one)
+    shapes = jax.eval_shape(collect, take(jnp.int32(0)), one)
     out0 = tree.tree_map(lambda s: jnp.zeros((N,) + s.shape, s.dtype), shapes)
     q = jax.lax.while_loop(lambda q: jnp.any(q[0] < N), body, (idx0, slots0, jnp.asarray(W, jnp.int32), out0))
     return q[3]

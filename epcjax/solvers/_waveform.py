@@ -123,7 +123,8 @@ def split_interval(
         queue: ``None`` (default), or under `jax.vmap` over B lanes: the B n_valves valve blocks
             run on one work queue of ceil(``queue`` B) lanes and the B chamber blocks on one of
             ceil(``queue`` B / n_valves) lanes (at least 16 each: narrower queues lose on the
-            CPU; a queue with a lane per block is the vmapped loop), each lane taking the next
+            CPU; the chamber queue at most 64 on the CPU, where wider ones run slower; a queue
+            with a lane per block is the vmapped loop), each lane taking the next
             block as soon as its own is done, instead of vmapped loops that all run until the
             slowest lane is done (each block takes the same steps; results equal to rounding).
             Forward only: not reverse-mode differentiable. Called without vmap: the default
@@ -287,17 +288,26 @@ def _queued(spec: _Spec, static):
 MIN_QUEUE_LANES = 16
 
 
-def _lanes(wanted: float) -> int:
-    """A queue's lanes: ceil(``wanted``), at least `MIN_QUEUE_LANES` (`_fused.integrate_queue` runs
-    the plain vmapped loop once that is every block)."""
-    return max(math.ceil(wanted), MIN_QUEUE_LANES)
+# The chamber queue runs slower per block step above this many lanes on the CPU (the lanes' block
+# states and stroke tables outgrow the cache): its queue alone at 1024 envs 1.4-1.6x faster on 64
+# lanes than on 256, at 256 envs 64 lanes as fast as 16-48 and 1.5x faster than 96 (docs/performance.md)
+MAX_CHAMBER_LANES_CPU = 64
+
+
+def _lanes(wanted: float, cap: int | None = None) -> int:
+    """A queue's lanes: ceil(``wanted``), at least `MIN_QUEUE_LANES`, at most ``cap`` (if given and
+    on the CPU) (`_fused.integrate_queue` runs the plain vmapped loop once that is every block)."""
+    lanes = max(math.ceil(wanted), MIN_QUEUE_LANES)
+    if cap is not None and jax.default_backend() == "cpu":
+        lanes = min(lanes, max(cap, MIN_QUEUE_LANES))
+    return lanes
 
 
 def _batch(spec: _Spec, model_of, on, t_off, y0, Ts):
     """A batch of B lanes (leading axes B; ``model_of(lane)`` the lane's model): the B n_valves valve
     blocks on one queue of ceil(``spec.queue`` B) lanes, then the B chamber blocks on one of
-    ceil(``spec.queue`` B / n_valves) lanes, each at least `MIN_QUEUE_LANES`
-    (`_fused.integrate_queue`). Each block takes the steps it takes under `_lane`. Forward only
+    ceil(``spec.queue`` B / n_valves) lanes (at most `MAX_CHAMBER_LANES_CPU` on the CPU), each at least
+    `MIN_QUEUE_LANES` (`_fused.integrate_queue`). Each block takes the steps it takes under `_lane`. Forward only
     (no reverse-mode AD)."""
     m0 = model_of(0)
     tgs = Ts[:, None] * jnp.arange(spec.G + 1) / spec.G  # (B, G+1)
@@ -307,15 +317,19 @@ def _batch(spec: _Spec, model_of, on, t_off, y0, Ts):
 
 def valve_queue(spec: _Spec, model_of, on, t_off, y0, Ts, tgs, p_ch, held: bool):
     """Step 1 of the module docstring for a batch (`_batch`'s arguments, ``tgs`` (B, G+1) the grids,
-    ``p_ch`` (B, G+1) [Pa]): the valve blocks on their queue, the valves switched on first (they take
-    ~2x the steps of the others). Returns ys (B, n_valves, G+1, 3), final states, steps, codes."""
+    ``p_ch`` (B, G+1) [Pa]): the valve blocks on their queue, the valves switched on first, those at
+    rest last. Returns ys (B, n_valves, G+1, 3), final states, steps, codes."""
     m0 = model_of(0)
     nv_, B = m0.n_valves, y0.shape[0]
     vscale = _scales(m0, spec.meters)[0]
     on = on > 0.5
     switches = on & (t_off < Ts[:, None])
     yv0 = y0[:, : 3 * nv_].reshape(B, nv_, 3)
-    order = jnp.argsort(-on.reshape(-1).astype(jnp.int32), stable=True)
+    # the longest blocks first, so that short ones fill the tail: switched-on valves (~47 steps at
+    # the env's tolerance), then switched-off ones still carrying current or moving (~32), then those
+    # at rest (~12): 166 queue iterations at 256 envs against 178 with the switched-on ones first only
+    astir = (jnp.abs(yv0[..., 0]) > 1e-3) | (jnp.abs(yv0[..., 1]) > 1e-3)  # > 1 mA or > 1 mm/s
+    order = jnp.argsort(-(2 * on.astype(jnp.int32) + astir.astype(jnp.int32)).reshape(-1), stable=True)
     vprob = dict(lane=jnp.repeat(jnp.arange(B), nv_)[order], k=jnp.tile(jnp.arange(nv_), B)[order])
 
     def make(p):
@@ -345,7 +359,7 @@ def chamber_queue(spec: _Spec, model_of, y0, tgs, ys_v, valve_steps):
         return _fused.loop(rhs, zs0, tgs[b, 0], tgs[b, -1], tgs[b], None, autonomous=False, sparsity=sparsity,
                            **spec.opts)  # fmt: skip
 
-    res = _fused.integrate_queue(make, dict(lane=corder), _lanes(spec.queue * B / nv_))
+    res = _fused.integrate_queue(make, dict(lane=corder), _lanes(spec.queue * B / nv_, MAX_CHAMBER_LANES_CPU))
     res = jax.tree_util.tree_map(lambda a: a[jnp.argsort(corder)], res)
     return res.ys * cscale, res.z_final * cscale, res.num_steps, res.result
 

@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 
 import epcjax
 from epcjax.models.base import Sparsity
-from epcjax.solvers._rosenbrock import _small_inverse, arrow_inverse
+from epcjax.solvers._rosenbrock import _small_inverse, arrow_inverse, quadrature_inverse
 
 M0_SPARSITY = epcjax.make_model("m0").jacobian_sparsity()
 
@@ -52,9 +52,35 @@ def test_arrow_inverse_is_the_inverse(seed, diag, metered):
 
 def test_small_inverses_in_closed_form():
     rng = np.random.default_rng(1)
-    for b in (1, 2, 3):
+    for b in (1, 2, 3, 4):
         M = rng.normal(size=(50, b, b)) + 2.0 * np.eye(b)
         np.testing.assert_allclose(np.asarray(_small_inverse(jnp.asarray(M))), np.linalg.inv(M), rtol=1e-10, atol=1e-12)
+
+
+@functools.cache
+def _quadrature_fn(quadrature: tuple):
+    return jax.jit(jax.vmap(lambda w: quadrature_inverse(w, quadrature)))
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), log_shift=st.floats(-2.0, 6.0), interleaved=st.booleans())
+def test_quadrature_inverse_is_the_dense_inverse(seed, log_shift, interleaved):
+    """W = I / (h gamma) - J with J's meter columns zero (the split scheme's chamber block with its
+    four meters last; or the meters interleaved with the states), against LAPACK's dense inverse,
+    for shifts from below the entries' scale to a stiff step's. Caught: the lower block's sign,
+    the meters' diagonal not inverted, a wrong un-permutation."""
+    n = 8
+    meter = np.array([False, True] * 4) if interleaved else np.arange(n) >= 4
+    pattern = np.broadcast_to(~meter[None, :], (n, n))
+    sp = Sparsity(pattern, np.arange(n))
+    assert sp.quadrature == tuple(int(j) for j in np.flatnonzero(meter))
+    rng = np.random.default_rng(seed)
+    J = np.where(pattern, rng.normal(size=(8, n, n)) * 10.0 ** rng.uniform(-1, 1, (8, n, n)), 0.0)
+    W = np.eye(n) * 10.0**log_shift - J
+    got = np.asarray(_quadrature_fn(sp.quadrature)(jnp.asarray(W)))
+    ref = np.linalg.inv(W)
+    for g, r, w in zip(got, ref, W):
+        assert np.max(np.abs(g - r)) <= 1e-12 * np.linalg.cond(w) * np.max(np.abs(r))
 
 
 def test_m0_declares_its_valves_as_the_blocks():

@@ -43,6 +43,21 @@ def test_fast_pchip_is_the_table():
     assert np.allclose(g_fast, g_table, rtol=1e-10, atol=1e-10)
 
 
+def test_fast_pchip_vmapped_over_tables_is_each_table():
+    """Per-lane tables (the env's randomised plants) under vmap, against each table alone through
+    interpax: the cell lookup must pick each lane's own cell, inside, at the knots and outside."""
+    table = PchipTable.default()
+    rng = np.random.default_rng(3)
+    F = np.asarray(table.F_knots) * rng.uniform(0.8, 1.2, (6, 1)) + rng.normal(0, 50, (6, table.F_knots.shape[0]))
+    F = np.sort(F, axis=1)  # monotone tables, as a load characteristic
+    x_knots = np.asarray(table.x_knots)[None, :] * rng.uniform(0.9, 1.1, (6, 1))
+    xs = np.concatenate([rng.uniform(-3e-3, 26e-3, (6, 40)), x_knots], axis=1)
+    fast = jax.jit(jax.vmap(lambda xk, f, x: FastPchip.of(PchipTable(xk, f, scale=1.1)).force(x)))(x_knots, F, xs)
+    for lane in range(6):
+        ref = PchipTable(x_knots[lane], F[lane], scale=1.1).force(jnp.asarray(xs[lane]))
+        np.testing.assert_allclose(np.asarray(fast[lane]), np.asarray(ref), rtol=1e-12, atol=1e-9)
+
+
 def test_held_input_is_the_schedule():
     sched = epcjax.get_scenario("clutching").duty
     times = jnp.asarray(np.concatenate([np.asarray(sched.t_switch)[:15], np.linspace(0.0, 1.4, 57)]))
@@ -431,3 +446,29 @@ def test_the_work_queue_runs_each_problem_as_its_own_loop(n_slots):
     exact = np.exp(-np.asarray(problems["lam"])[:, None] * np.asarray(problems["ts"]))[:, :, None] * np.array([1.0, 2.0])
     np.testing.assert_allclose(np.asarray(queued.ys), exact, rtol=1e-5, atol=1e-9)
     np.testing.assert_array_equal(np.asarray(queued.t_final), np.asarray(problems["t1"]))
+
+
+def test_the_work_queue_marks_what_a_failed_problem_did_not_reach():
+    """The queue's lanes keep their output buffers from problem to problem: a problem that runs out
+    of steps (60 here; the stiff decays need hundreds) must still read inf at the samples it did not
+    reach, as its own loop does, not the samples of the lane's previous problem."""
+    from epcjax.solvers import _fused
+
+    n = 37
+    rng = np.random.default_rng(4)
+    problems = dict(lam=jnp.asarray(rng.permutation(np.geomspace(1.0, 1e4, n))), t1=jnp.linspace(0.5, 2.0, n))
+    problems["ts"] = problems["t1"][:, None] * jnp.linspace(0.0, 1.0, 201)
+    kw = dict(rtol=1e-8, atol=1e-10, dt0=1e-4, pcoeff=0.0, icoeff=1.0, max_steps=60, autonomous=True)
+
+    def args(p):
+        return (lambda t0, t1: lambda t, z: -p["lam"] * z), jnp.array([1.0, 2.0]), 0.0, p["t1"], p["ts"], None
+
+    queued = jax.jit(lambda ps: _fused.integrate_queue(lambda p: _fused.loop(*args(p), **kw), ps, 5))(problems)
+    plain = jax.jit(jax.vmap(lambda p: _fused.integrate(*args(p), **kw)))(problems)
+    failed = np.asarray(plain.result) != 0
+    assert 3 <= failed.sum() <= n - 3  # some problems fail, some do not
+    assert np.isinf(np.asarray(plain.ys)[failed]).any(axis=(1, 2)).all()  # each failure leaves samples unreached
+    np.testing.assert_array_equal(np.asarray(queued.result), np.asarray(plain.result))
+    np.testing.assert_array_equal(np.asarray(queued.num_steps), np.asarray(plain.num_steps))
+    np.testing.assert_array_equal(np.isinf(np.asarray(queued.ys)), np.isinf(np.asarray(plain.ys)))
+    np.testing.assert_allclose(np.asarray(queued.ys), np.asarray(plain.ys), rtol=1e-8, atol=1e-12)  # lane widths round apart

@@ -241,7 +241,10 @@ def test_the_queue_refuses_a_bad_lane_count(models, intervals, queue):
         split_interval(models["m0"], on[0], t_off[0], y0[0], TS, config=_cfg(1e-4), queue=queue)
 
 
-def test_a_queue_has_at_least_16_lanes():
-    from epcjax.solvers._waveform import _lanes
+def test_a_queue_has_at_least_16_lanes_and_the_chamber_queue_at_most_64_on_the_cpu():
+    from epcjax.solvers._waveform import MAX_CHAMBER_LANES_CPU, _lanes
 
     assert (_lanes(3.0), _lanes(16.0), _lanes(100.2), _lanes(256)) == (16, 16, 101, 256)
+    assert jax.default_backend() == "cpu"  # the suite's machine
+    assert MAX_CHAMBER_LANES_CPU == 64
+    assert (_lanes(3.0, 64), _lanes(40.5, 64), _lanes(256, 64), _lanes(100, 8)) == (16, 41, 64, 16)
