@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 
 import epcjax
 from epcjax.models.base import Sparsity
-from epcjax.solvers._rosenbrock import _small_inverse, arrow_inverse, quadrature_inverse
+from epcjax.solvers._linalg import arrow_inverse, quadrature_inverse, small_inverse
 
 M0_SPARSITY = epcjax.make_model("m0").jacobian_sparsity()
 
@@ -50,11 +50,11 @@ def test_arrow_inverse_is_the_inverse(seed, diag, metered):
         assert np.max(np.abs(g - r)) <= 1e-13 * c * np.max(np.abs(r)), (np.max(np.abs(g - r)), c)
 
 
-def test_small_inverses_in_closed_form():
+def testsmall_inverses_in_closed_form():
     rng = np.random.default_rng(1)
     for b in (1, 2, 3, 4):
         M = rng.normal(size=(50, b, b)) + 2.0 * np.eye(b)
-        np.testing.assert_allclose(np.asarray(_small_inverse(jnp.asarray(M))), np.linalg.inv(M), rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(small_inverse(jnp.asarray(M))), np.linalg.inv(M), rtol=1e-10, atol=1e-12)
 
 
 @functools.cache
