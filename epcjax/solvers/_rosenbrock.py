@@ -221,7 +221,7 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
             `Sparsity.quadrature` states (`quadrature_inverse`), else by LAPACK; an LU
             factorisation above), ``"inverse"`` (LAPACK's), ``"lu"`` or ``"arrow"`` (W^-1 formed
             block by block, `arrow_inverse`, where the sparsity declares an arrow structure, as
-            M0's does: the same inverse, 1.28x an M0 batch of 256 lanes; a single solve ~1.05x).
+            M0's does: the same inverse, 1.5x an M0 batch of 256 lanes and a single solve).
         autonomous: the vector field does not depend on t within a step (skip df/dt); true of
             the plants under a piecewise-constant input whose switching instants the step-size
             controller lands on (epcjax sets it there).

@@ -417,31 +417,37 @@ def test_filter_jit_compiler_options_fail_safe(monkeypatch):
         FilterJit(lambda m, x: m.k * x + "a")(m, x)
 
 
-@pytest.mark.parametrize("n_slots", [5, 24])
-def test_the_work_queue_runs_each_problem_as_its_own_loop(n_slots):
-    """`_fused.integrate_queue`: 37 decays dz/dt = -lam z (lam from 1 to 1e4 per second, so from a
-    handful to hundreds of steps) over horizons of their own, on 5 or 24 lanes that take the next
-    problem when theirs is done (1 or 3 lanes collected per iteration, so lanes that end together
-    wait their turn): every problem takes exactly the steps of its own `integrate` loop (vmapped),
-    its samples are that loop's (to rounding: the lanes are vectorised apart) and the closed form
-    to the tolerance."""
+def _decays(seed: int, n_samples: int, max_steps: int, n_slots: int):
+    """37 decays dz/dt = -lam z (lam from 1 to 1e4 per second, so from a handful to hundreds of
+    steps) over horizons of their own, on the work queue of ``n_slots`` lanes and as vmapped
+    `integrate` loops: (problems, queued, plain)."""
     from epcjax.solvers import _fused
 
     n = 37
-    rng = np.random.default_rng(3)
+    rng = np.random.default_rng(seed)
     problems = dict(lam=jnp.asarray(rng.permutation(np.geomspace(1.0, 1e4, n))), t1=jnp.linspace(0.5, 2.0, n))
-    problems["ts"] = problems["t1"][:, None] * jnp.linspace(0.0, 1.0, 11)
-    kw = dict(rtol=1e-8, atol=1e-10, dt0=1e-4, pcoeff=0.0, icoeff=1.0, max_steps=4096, autonomous=True)
+    problems["ts"] = problems["t1"][:, None] * jnp.linspace(0.0, 1.0, n_samples)
+    kw = dict(rtol=1e-8, atol=1e-10, dt0=1e-4, pcoeff=0.0, icoeff=1.0, max_steps=max_steps, autonomous=True)
 
     def args(p):
         return (lambda t0, t1: lambda t, z: -p["lam"] * z), jnp.array([1.0, 2.0]), 0.0, p["t1"], p["ts"], None
 
     queued = jax.jit(lambda ps: _fused.integrate_queue(lambda p: _fused.loop(*args(p), **kw), ps, n_slots))(problems)
     plain = jax.jit(jax.vmap(lambda p: _fused.integrate(*args(p), **kw)))(problems)
+    return problems, queued, plain
+
+
+@pytest.mark.parametrize("n_slots", [5, 24])
+def test_the_work_queue_runs_each_problem_as_its_own_loop(n_slots):
+    """`_fused.integrate_queue` (`_decays`) on 5 or 24 lanes that take the next problem when theirs
+    is done (1 or 3 lanes collected per iteration, so lanes that end together wait their turn):
+    every problem takes exactly the steps of its own `integrate` loop (vmapped), its samples are
+    that loop's (to rounding: the lanes are vectorised apart) and the closed form to the tolerance."""
+    problems, queued, plain = _decays(3, 11, 4096, n_slots)
     steps = np.asarray(plain.num_steps)
     assert steps.max() > 5 * steps.min()  # the problems take very different step counts
     np.testing.assert_array_equal(np.asarray(queued.num_steps), steps)
-    np.testing.assert_array_equal(np.asarray(queued.result), np.zeros(n, int))
+    np.testing.assert_array_equal(np.asarray(queued.result), np.zeros(steps.shape[0], int))
     np.testing.assert_allclose(np.asarray(queued.ys), np.asarray(plain.ys), rtol=1e-9, atol=1e-12)  # lane widths round apart
     exact = np.exp(-np.asarray(problems["lam"])[:, None] * np.asarray(problems["ts"]))[:, :, None] * np.array([1.0, 2.0])
     np.testing.assert_allclose(np.asarray(queued.ys), exact, rtol=1e-5, atol=1e-9)
@@ -452,21 +458,9 @@ def test_the_work_queue_marks_what_a_failed_problem_did_not_reach():
     """The queue's lanes keep their output buffers from problem to problem: a problem that runs out
     of steps (60 here; the stiff decays need hundreds) must still read inf at the samples it did not
     reach, as its own loop does, not the samples of the lane's previous problem."""
-    from epcjax.solvers import _fused
-
-    n = 37
-    rng = np.random.default_rng(4)
-    problems = dict(lam=jnp.asarray(rng.permutation(np.geomspace(1.0, 1e4, n))), t1=jnp.linspace(0.5, 2.0, n))
-    problems["ts"] = problems["t1"][:, None] * jnp.linspace(0.0, 1.0, 201)
-    kw = dict(rtol=1e-8, atol=1e-10, dt0=1e-4, pcoeff=0.0, icoeff=1.0, max_steps=60, autonomous=True)
-
-    def args(p):
-        return (lambda t0, t1: lambda t, z: -p["lam"] * z), jnp.array([1.0, 2.0]), 0.0, p["t1"], p["ts"], None
-
-    queued = jax.jit(lambda ps: _fused.integrate_queue(lambda p: _fused.loop(*args(p), **kw), ps, 5))(problems)
-    plain = jax.jit(jax.vmap(lambda p: _fused.integrate(*args(p), **kw)))(problems)
+    _, queued, plain = _decays(4, 201, 60, 5)
     failed = np.asarray(plain.result) != 0
-    assert 3 <= failed.sum() <= n - 3  # some problems fail, some do not
+    assert 3 <= failed.sum() <= failed.shape[0] - 3  # some problems fail, some do not
     assert np.isinf(np.asarray(plain.ys)[failed]).any(axis=(1, 2)).all()  # each failure leaves samples unreached
     np.testing.assert_array_equal(np.asarray(queued.result), np.asarray(plain.result))
     np.testing.assert_array_equal(np.asarray(queued.num_steps), np.asarray(plain.num_steps))
