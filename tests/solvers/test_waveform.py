@@ -245,6 +245,8 @@ def test_a_queue_has_at_least_16_lanes_and_the_chamber_queue_at_most_64_on_the_c
     from epcjax.solvers._waveform import MAX_CHAMBER_LANES_CPU, _lanes
 
     assert (_lanes(3.0), _lanes(16.0), _lanes(100.2), _lanes(256)) == (16, 16, 101, 256)
-    assert jax.default_backend() == "cpu"  # the suite's machine
     assert MAX_CHAMBER_LANES_CPU == 64
-    assert (_lanes(3.0, 64), _lanes(40.5, 64), _lanes(256, 64), _lanes(100, 8)) == (16, 41, 64, 16)
+    if jax.default_backend() == "cpu":
+        assert (_lanes(3.0, 64), _lanes(40.5, 64), _lanes(256, 64), _lanes(100, 8)) == (16, 41, 64, 16)
+    else:  # the cap is the CPU's (its cache), not an accelerator's
+        assert (_lanes(3.0, 64), _lanes(256, 64)) == (16, 256)
