@@ -162,8 +162,8 @@ class FastPchip(LoadCharacteristic):
         table is in cell 0 and above it in the last): a cell's values are then weighted sums,
         exact (one weight 1, the others 0). Why not an index: under vmap over per-lane tables an
         index is a gather per lane, which XLA's CPU backend runs element by element; the sums
-        vectorise (the load force 3x cheaper in the M0 chamber right-hand side,
-        docs/performance.md)."""
+        vectorise (the load force 0.31 against 0.12 us per lane-evaluation of the M0 chamber
+        right-hand side at 64 lanes, docs/performance.md)."""
         n = self.x_knots.shape[-1]
         j = jnp.sum(x[..., None] >= self.x_knots[1:-1], axis=-1)  # 0..n-2, no search loop
         return (j[..., None] == jnp.arange(n - 1)).astype(x.dtype)

@@ -302,8 +302,8 @@ def integrate_queue(make: Callable[[object], Loop], problems, n_slots: int) -> R
         new = lp.body(st)
         # every field but ys selected between the body's and the old state: a done lane's body
         # writes rows only at and beyond its save_index, which `collect` masks. (Selecting ys too
-        # cost a select and two copies of the whole output buffer per iteration: half of the M0
-        # valve queue's time.)
+        # cost a select and two copies of the whole output buffer per iteration: the M0 valve
+        # queue at 256 envs 1.33x faster without them, side by side; docs/performance.md.)
         new = tree.tree_map(lambda a, b: jnp.where(live, a, b), new._replace(ys=st.ys), st)._replace(ys=new.ys)
         return new, lp.cond(new)
 

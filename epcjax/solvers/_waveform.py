@@ -328,6 +328,7 @@ def valve_queue(spec: _Spec, model_of, on, t_off, y0, Ts, tgs, p_ch, held: bool)
     # the longest blocks first, so that short ones fill the tail: switched-on valves (~47 steps at
     # the env's tolerance), then switched-off ones still carrying current or moving (~32), then those
     # at rest (~12): 166 queue iterations at 256 envs against 178 with the switched-on ones first only
+    # (a replay of the queue's schedule from the blocks' step counts, which reproduces the 178)
     astir = (jnp.abs(yv0[..., 0]) > 1e-3) | (jnp.abs(yv0[..., 1]) > 1e-3)  # > 1 mA or > 1 mm/s
     order = jnp.argsort(-(2 * on.astype(jnp.int32) + astir.astype(jnp.int32)).reshape(-1), stable=True)
     vprob = dict(lane=jnp.repeat(jnp.arange(B), nv_)[order], k=jnp.tile(jnp.arange(nv_), B)[order])
