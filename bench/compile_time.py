@@ -80,8 +80,8 @@ elif what == "grad_w":
 elif what == "jacfwd_w":
     f = jax.jit(jax.jacfwd(lambda lam: traj(lam, epcjax.SolverConfig(solver=epcjax.ROS34PW2(), adjoint="forward"))))
     fn = lambda: f(lam0).block_until_ready()
-elif what == "grad_rolled":
-    cfg = epcjax.SolverConfig(solver=epcjax.Rodas5P(rolled_stages=True))
+elif what == "grad_unrolled":
+    cfg = epcjax.SolverConfig(solver=epcjax.Rodas5P(rolled_stages=False))
     f = jax.jit(jax.grad(lambda lam: jnp.mean(traj(lam, cfg)[:, 15] ** 2)))
     fn = lambda: f(lam0).block_until_ready()
 elif what == "env":
@@ -120,14 +120,14 @@ ENTRIES = [
     ("m0", "gradient", "sens.gradient M0, reverse mode, 6 params"),
     ("m0", "jacfwd", "jax.jit(jax.jacfwd(solve)) M0, 6 params"),
     ("m0", "grad", "jax.jit(jax.grad(loss of solve)) M0, 6 params"),
-    ("m0", "grad_rolled", "jax.jit(jax.grad(loss of solve)) M0, 6 params, Rodas5P(rolled_stages=True)"),
+    ("m0", "grad_unrolled", "jax.jit(jax.grad(loss of solve)) M0, 6 params, Rodas5P(rolled_stages=False)"),
     ("m0", "gradient_w", "sens.gradient M0, reverse mode, 6 params, ROS34PW2"),
     ("m0", "jacfwd_w", "jax.jit(jax.jacfwd(solve)) M0, 6 params, ROS34PW2"),
     ("m0", "grad_w", "jax.jit(jax.grad(loss of solve)) M0, 6 params, ROS34PW2"),
     ("m0", "env", "gymnasium.make('epcjax/ClutchM0-v0').step"),
     ("m0", "vec256", "gymnasium.make_vec('epcjax/ClutchM0-v0', 256).step"),
 ]
-DERIVATIVES = ("sensitivity", "gradient", "jacfwd", "grad", "grad_rolled", "gradient_w", "jacfwd_w", "grad_w")
+DERIVATIVES = ("sensitivity", "gradient", "jacfwd", "grad", "grad_unrolled", "gradient_w", "jacfwd_w", "grad_w")
 
 
 def run_entry(name: str, what: str, cache: Path, pythonpath: str | None = None) -> dict:

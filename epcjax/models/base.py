@@ -117,6 +117,22 @@ class Sparsity:
         border = None if self.border is None else (*self.border, *range(n, n + n_extra))
         return Sparsity(P, np.concatenate([self.color, np.zeros(n_extra, dtype=int)]), border)
 
+    def without(self, states) -> "Sparsity | None":
+        """The pattern of the other states (those of ``states`` removed, the rest in order), with
+        the border that remains, or ``None`` where no arrow structure remains (for the
+        `quadrature_inverse`'s rest: the metered M0's meters out, M0's arrow back)."""
+        keep = np.setdiff1d(np.arange(self.pattern.shape[0]), np.asarray(states, dtype=int))
+        if self.border is None:
+            return None
+        where = {int(j): i for i, j in enumerate(keep)}
+        border = tuple(where[b] for b in self.border if b in where)
+        if not border:
+            return None
+        try:
+            return Sparsity(self.pattern[np.ix_(keep, keep)], self.color[keep], border=border)
+        except ValueError:  # the colouring is valid on any subset; the blocks may not be equal
+            return None
+
     @classmethod
     def dense(cls, n: int) -> "Sparsity":
         return cls(np.ones((n, n), dtype=bool), np.arange(n))

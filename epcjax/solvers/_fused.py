@@ -16,6 +16,7 @@ diffrax's `RecursiveCheckpointAdjoint`); both vmap.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Callable, NamedTuple
 
 import equinox as eqx
@@ -76,8 +77,67 @@ def integrate(step_rhs: Callable, z0, t0, t1, ts, jumps, *, kind: str = "lax", c
     ``kind="checkpointed"`` only: ``checkpoints`` step states are kept for the backward pass;
     ``None``: all ``max_steps`` (nothing is recomputed; memory ``max_steps`` carries, allocated
     only under reverse-mode AD), else at most this many (the backward pass recomputes steps from
-    them; `quantise` keeps the replay on the forward steps)."""
+    them; `quantise` keeps the replay on the forward steps).
+
+    A solver with ``rolled_stages=None`` (the default) under ``kind="checkpointed"`` runs with its
+    stages unrolled, except under reverse-mode AD, which differentiates the same loop with rolled
+    stages (`_stages_by_use`)."""
+    solver = kw.get("solver")
+    if kind == "checkpointed" and (solver is None or solver.rolled_stages is None):
+        return _stages_by_use(step_rhs, z0, t0, t1, ts, jumps, checkpoints, kw)
     return run(loop(step_rhs, z0, t0, t1, ts, jumps, kind=kind, **kw), kind, checkpoints)
+
+
+def _stages_by_use(step_rhs, z0, t0, t1, ts, jumps, checkpoints, kw) -> Result:
+    """The checkpointed loop with unrolled stages when it is run, and with rolled ones when it is
+    differentiated in reverse mode (a custom VJP whose forward pass is the rolled loop's `jax.vjp`).
+
+    Why: unrolled stages make the fastest plain solve (a rolled M0 solve runs ~1.6x longer), while
+    the backward pass of unrolled stages holds the transposes of every stage (8 for Rodas5P): the
+    first reverse gradient of an M0 solve compiled in ~23 s against ~12 s rolled, and ran 1.2x
+    longer (docs/performance.md "Compile time"). The two loops differ by rounding only (a step
+    sequence may part where a rounding tips an acceptance): the value a `jax.value_and_grad`
+    returns is the rolled loop's."""
+    solver = kw.get("solver") or Rodas5P()
+    dtype = jnp.result_type(z0, float)
+    t_ex = jnp.zeros((), dtype)
+    # the vector field's closed-over arrays (parameters, inputs) as explicit leaves of the custom VJP
+    field = eqx.filter_closure_convert(lambda a, b, t, z: step_rhs(a, b)(t, z), t_ex, t_ex, t_ex,
+                                       jnp.zeros(jnp.shape(z0), dtype))  # fmt: skip
+    dyn, static = eqx.partition(kw, eqx.is_array)
+
+    def solve_with(rolled: bool, operands) -> Result:
+        field, z0, t0, t1, ts, jumps, dyn = operands
+        opts = eqx.combine(dyn, static) | {"solver": dataclasses.replace(solver, rolled_stages=rolled)}
+        lp = loop(lambda a, b: lambda t, z: field(a, b, t, z), z0, t0, t1, ts, jumps, kind="checkpointed", **opts)
+        return run(lp, "checkpointed", checkpoints)
+
+    @eqx.filter_custom_vjp
+    def by_use(operands):
+        return solve_with(False, operands)
+
+    out_struct = {}  # the output's shapes, recorded when the forward pass is traced
+
+    def fwd(perturbed, operands):
+        # only what the caller differentiates (not t0, t1, ts and the jumps unless it does)
+        diff, fixed = eqx.partition(operands, perturbed)
+        out, vjp = eqx.filter_vjp(lambda d: solve_with(True, eqx.combine(d, fixed)), diff)
+        out_struct["out"] = jax.eval_shape(lambda: out)
+        return out, vjp
+
+    def bwd(vjp, cotangent, perturbed, operands):
+        del perturbed, operands
+
+        def dense(c, like):  # an output the caller did not differentiate comes as None
+            inexact = jnp.issubdtype(like.dtype, jnp.inexact)
+            return jnp.zeros(like.shape, like.dtype) if c is None and inexact else (c if inexact else None)
+
+        cotangent = jax.tree.map(dense, cotangent, out_struct["out"], is_leaf=lambda x: x is None)
+        return vjp(cotangent)[0]
+
+    by_use.def_fwd(fwd)
+    by_use.def_bwd(bwd)
+    return by_use((field, z0, t0, t1, ts, jumps, dyn))
 
 
 def run(lp: Loop, kind: str = "lax", checkpoints: int | None = None) -> Result:

@@ -37,6 +37,7 @@ def _inverse4(M):
 
 
 SMALL_MAX_N = 4  # up to this size `small_inverse` inverts in closed form
+INV_MAX_N = 24  # up to this size the stage solves use W^-1 (a matvec each), above an LU
 
 
 def small_inverse(M):
@@ -98,21 +99,42 @@ def arrow_inverse(W, blocks: np.ndarray, border: np.ndarray):
     return out.at[border[:, None], border[None, :]].set(Si)
 
 
-def quadrature_inverse(W, quadrature: tuple):
+def auto_inverse(W, sparsity=None):
+    """W^-1 in the cheapest exact form that the size and the `Sparsity` allow (``linear_solver=
+    "auto"``), or ``None`` above `INV_MAX_N` states (an LU then): in closed form up to
+    `SMALL_MAX_N` states (M1, M2, the split scheme's valve blocks); by blocks where states feed
+    no rate (`quadrature_inverse`: the split scheme's chamber block with its meters, the metered
+    M0), with the rest inverted here again; block by block where the sparsity declares an arrow
+    (`arrow_inverse`: M0, 1.5x a batch and a single solve against LAPACK's 16x16); else LAPACK's."""
+    n = W.shape[-1]
+    if n <= SMALL_MAX_N:
+        return small_inverse(W)
+    if sparsity is not None and sparsity.quadrature:
+        rest = sparsity.without(sparsity.quadrature)
+        return quadrature_inverse(W, sparsity.quadrature, inner=lambda A: auto_inverse(A, rest))
+    if sparsity is not None and sparsity.border is not None:
+        return arrow_inverse(W, sparsity.blocks, np.asarray(sparsity.border))
+    return jnp.linalg.inv(W) if n <= INV_MAX_N else None
+
+
+def quadrature_inverse(W, quadrature: tuple, inner=None):
     """W^-1 where the ``quadrature`` states (sorted indices) feed no rate (their columns of J are
     zero, as the split scheme's mass meters): with R the other states,
 
         W = [[W_RR, 0], [W_QR, D]],   W^-1 = [[W_RR^-1, 0], [-D^-1 W_QR W_RR^-1, D^-1]],
 
-    D = W_QQ diagonal (I / (h gamma)). W_RR is inverted in closed form up to `SMALL_MAX_N` states
-    (`small_inverse`), else by LAPACK. Why by hand: no library inverts this structure inside a
+    D = W_QQ diagonal (I / (h gamma)). W_RR is inverted by ``inner(W_RR)`` if given (`auto_inverse`
+    passes itself), else in closed form up to `SMALL_MAX_N` states (`small_inverse`), else by
+    LAPACK. Why by hand: no library inverts this structure inside a
     jitted, vmapped step; on M0's chamber block with its four meters (8 states) it replaces
     LAPACK's 8x8 inverse by a closed-form 4x4 (docs/performance.md)."""
     n = W.shape[-1]
     quad = np.asarray(quadrature)
     rest = np.setdiff1d(np.arange(n), quad)
     A = W[rest[:, None], rest[None, :]]
-    Ai = small_inverse(A) if rest.size <= SMALL_MAX_N else jnp.linalg.inv(A)
+    Ai = inner(A) if inner is not None else None
+    if Ai is None:
+        Ai = small_inverse(A) if rest.size <= SMALL_MAX_N else jnp.linalg.inv(A)
     dq = 1.0 / W[quad, quad]
     lower = -dq[:, None] * (W[quad[:, None], rest[None, :]] @ Ai)
     # in the order (R, Q), then back to the states' order (static index arrays)

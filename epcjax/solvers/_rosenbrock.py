@@ -33,7 +33,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ..models.base import Sparsity
-from ._linalg import SMALL_MAX_N, arrow_inverse, quadrature_inverse, small_inverse
+from ._linalg import arrow_inverse, auto_inverse
 
 
 class Tableau(NamedTuple):
@@ -216,24 +216,26 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
         sparsity: a `Sparsity` of df/dy (fewer evaluations for the finite-difference Jacobian),
             or ``None`` (dense: 1 + n evaluations). The fused loop uses the model's own
             (`PlantModel.jacobian_sparsity`) when this is ``None``.
-        linear_solver: ``"auto"`` (an explicit inverse up to `INV_MAX_N` states, one matvec per
-            stage: in closed form up to `SMALL_MAX_N` states, by blocks where the sparsity has
-            `Sparsity.quadrature` states (`quadrature_inverse`), else by LAPACK; an LU
-            factorisation above), ``"inverse"`` (LAPACK's), ``"lu"`` or ``"arrow"`` (W^-1 formed
-            block by block, `arrow_inverse`, where the sparsity declares an arrow structure, as
-            M0's does: the same inverse, 1.5x an M0 batch of 256 lanes and a single solve).
+        linear_solver: ``"auto"`` (the default: W^-1 in the cheapest exact form the size and
+            the sparsity allow, `auto_inverse`: in closed form up to 4 states, by blocks where
+            states feed no rate, block by block where the sparsity declares an arrow structure
+            as M0's does (1.5x an M0 batch and a single solve against LAPACK's 16x16), else
+            LAPACK's up to 24 states, one matvec per stage; an LU factorisation above),
+            ``"inverse"`` (LAPACK's dense inverse), ``"lu"`` or ``"arrow"`` (`arrow_inverse`;
+            an error where the sparsity declares no arrow).
         autonomous: the vector field does not depend on t within a step (skip df/dt); true of
             the plants under a piecewise-constant input whose switching instants the step-size
             controller lands on (epcjax sets it there).
         rolled_stages: the stages as one loop over the tableau's rows (``True``), or unrolled
-            (``False``), or ``None`` (the default): rolled under forward-mode AD (the fused loop
-            with ``adjoint="forward"``), unrolled otherwise. Unrolled stages fuse with the vector
-            field into one kernel per stage (the fastest plain solve); rolled ones put the vector
-            field and its tangents into the compiled program once instead of once per stage: the
-            first ``jax.jacfwd`` of an M0 solve compiles 2-3x faster at the same run time
-            (docs/performance.md "Compile time"), while a plain M0 solve runs ~1.2x slower and a
-            reverse-mode gradient ~1.3x slower with them (``True`` there: a first gradient that
-            compiles in about half the time, for a script that takes few).
+            (``False``), or ``None`` (the default): chosen by use. Unrolled stages fuse with the
+            vector field into one kernel per stage (the fastest plain solve: a rolled M0 solve
+            runs ~1.6x longer); rolled ones put the vector field and its derivatives into the
+            compiled program once instead of once per stage, so derivatives compile about twice
+            as fast and, in reverse mode, also run faster. ``None`` is therefore rolled under
+            forward-mode AD (the fused loop with ``adjoint="forward"``) and under reverse-mode AD
+            of the default checkpointed loop (a custom VJP: run, the loop is unrolled;
+            differentiated, its rolled twin; the two differ by rounding), unrolled otherwise
+            (docs/performance.md "Compile time").
 
     The state must be a 1-D array. The Jacobian is by forward differences, not by AD: the
     step's derivatives then need no second derivatives of f (and for a W-method, whose order
@@ -335,16 +337,14 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
                 raise ValueError(f"{type(self).__name__}(linear_solver='arrow') needs a Sparsity with a border "
                                  f"(an arrow structure, as M0 declares), got {sparsity!r}")  # fmt: skip
             Wi = arrow_inverse(W, sparsity.blocks, np.asarray(sparsity.border))
-        elif self.linear_solver == "auto" and n <= SMALL_MAX_N:
-            # closed form (adjugate): elementwise over vmapped lanes, where LAPACK runs one small
-            # factorisation per lane (M1/M2 and the split scheme's valve blocks)
-            Wi = small_inverse(W)
-        elif self.linear_solver == "auto" and sparsity is not None and sparsity.quadrature:
-            Wi = quadrature_inverse(W, sparsity.quadrature)  # the split scheme's chamber block with meters
-        elif self.linear_solver == "inverse" or (self.linear_solver == "auto" and n <= INV_MAX_N):
+        elif self.linear_solver == "auto":
+            Wi = auto_inverse(W, sparsity)
+        elif self.linear_solver == "inverse":
             Wi = jnp.linalg.inv(W)
         else:
-            Wi, lu = None, jax.scipy.linalg.lu_factor(W)
+            Wi = None
+        if Wi is None:
+            lu = jax.scipy.linalg.lu_factor(W)
 
         def solve(r):  # a matvec with W^-1 where it was formed, else the LU's triangular solves
             return Wi @ r if Wi is not None else jax.scipy.linalg.lu_solve(lu, r)
@@ -414,7 +414,6 @@ class ROS34PW2(AbstractRosenbrock):
     tableau: ClassVar[Tableau] = _ros34pw2()
 
 
-INV_MAX_N = 24  # up to this size the stage solves use W^-1 (a matvec each), above an LU
 LINEAR_SOLVERS = ("auto", "inverse", "lu", "arrow")
 ROSENBROCK_METHODS: dict[str, type[AbstractRosenbrock]] = {"rodas5p": Rodas5P, "rodas4": Rodas4, "ros34pw2": ROS34PW2}
 TABLEAUS = {name: cls.tableau for name, cls in ROSENBROCK_METHODS.items()}

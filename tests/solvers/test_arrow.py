@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 
 import epcjax
 from epcjax.models.base import Sparsity
-from epcjax.solvers._linalg import arrow_inverse, quadrature_inverse, small_inverse
+from epcjax.solvers._linalg import arrow_inverse, auto_inverse, quadrature_inverse, small_inverse
 
 M0_SPARSITY = epcjax.make_model("m0").jacobian_sparsity()
 
@@ -48,6 +48,48 @@ def test_arrow_inverse_is_the_inverse(seed, diag, metered):
     cond = np.linalg.cond(W)
     for g, r, c in zip(got, ref, cond):
         assert np.max(np.abs(g - r)) <= 1e-13 * c * np.max(np.abs(r)), (np.max(np.abs(g - r)), c)
+
+
+def _primitives(jaxpr) -> set[str]:
+    """The primitives of a jaxpr and of the jaxprs inside it (a jitted call's, a loop's)."""
+    out = set()
+    for eqn in jaxpr.eqns:
+        out.add(eqn.primitive.name)
+        for v in eqn.params.values():
+            for sub in v if isinstance(v, (tuple, list)) else (v,):
+                inner = getattr(sub, "jaxpr", sub)
+                if hasattr(inner, "eqns"):
+                    out |= _primitives(inner)
+    return out
+
+
+@functools.cache
+def _auto_fn(meters: str):
+    """(sparsity, jitted vmapped `auto_inverse`): M0, or M0 with four meters last (the env's) or first."""
+    sp = M0_SPARSITY if meters == "none" else M0_SPARSITY.with_rows_like(13, 4)
+    if meters == "first":
+        perm = np.r_[16:20, 0:16]
+        where = np.argsort(perm)
+        sp = Sparsity(sp.pattern[np.ix_(perm, perm)], sp.color[perm], border=tuple(int(where[b]) for b in sp.border))
+    return sp, jax.jit(jax.vmap(lambda w: auto_inverse(w, sp)))
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), log_shift=st.floats(-0.3, 4.0), meters=st.sampled_from(["none", "last", "first"]))
+def test_the_default_inverse_of_m0_is_exact_and_structured(seed, log_shift, meters):
+    """``linear_solver="auto"`` (the default) on M0 (16 states) and on a metered M0 (20: four
+    meters that feed no rate, last as in the env, or first): the inverse of LAPACK to rounding,
+    formed without a factorisation (no ``lu`` in its program: the arrow's blocks, and with meters
+    those split off first, then the arrow). Caught: the rest's border indices not renumbered
+    after the meters are removed, a path that falls back to LAPACK."""
+    sp, fn = _auto_fn(meters)
+    W = _arrow_matrix(sp, seed, 10.0**log_shift)
+    got = np.asarray(fn(jnp.asarray(W)))
+    ref = np.linalg.inv(W)
+    for g, r, c in zip(got, ref, np.linalg.cond(W)):
+        assert np.max(np.abs(g - r)) <= 1e-13 * c * np.max(np.abs(r)), (np.max(np.abs(g - r)), c)
+    prims = _primitives(jax.make_jaxpr(lambda w: auto_inverse(w, sp))(jnp.asarray(W[0])).jaxpr)
+    assert not prims & {"lu", "triangular_solve", "custom_linear_solve"}, prims
 
 
 def testsmall_inverses_in_closed_form():

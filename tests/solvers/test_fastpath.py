@@ -229,6 +229,37 @@ def test_rolled_stages_are_the_unrolled_method(solver):
     assert np.max(np.abs(S_u)) > 0.0
 
 
+def test_default_stages_unrolled_when_run_and_rolled_when_differentiated():
+    """``rolled_stages=None`` (the default) under the default checkpointed adjoint: a plain M1 solve
+    is the unrolled one bit for bit (the fastest run), and ``jax.value_and_grad`` of it is that of
+    the rolled one bit for bit (its backward pass compiles in about half the time); the gradient
+    agrees with central differences of the plain runs. The rolled and unrolled runs differ in
+    their last bits (the stage sums in another order), which lets both equalities fail."""
+    m1 = epcjax.make_model("m1")
+    setup = epcjax.get_scenario("clutching").setup("m1")
+    names = ("A_pst", "V_d")
+    lam0 = jnp.asarray([float(epcjax.params.get(m1.params, k)) for k in names])
+
+    def loss(lam, rolled):
+        p = epcjax.params.replace(m1.params, **dict(zip(names, lam)))
+        cfg = epcjax.SolverConfig(solver=epcjax.Rodas5P(rolled_stages=rolled), rtol=1e-8, atol=1e-8)
+        tr = epcjax.solve(eqx.tree_at(lambda m: m.params, m1, p), setup.inputs, setup.y0, 0.3, n_save=31,
+                          config=cfg, throw=False)  # fmt: skip
+        return jnp.sum(tr.y[:, 1])
+
+    plain = {r: _jit(lambda lam, r=r: loss(lam, r)) for r in (None, False, True)}
+    value = {r: float(f(lam0)) for r, f in plain.items()}
+    grads = {r: _jit(jax.value_and_grad(lambda lam, r=r: loss(lam, r)))(lam0) for r in (None, True)}
+    assert value[False] != value[True]  # the two stage forms part in the last bits
+    assert value[None] == value[False]
+    assert float(grads[None][0]) == float(grads[True][0]) == value[True]
+    np.testing.assert_array_equal(np.asarray(grads[None][1]), np.asarray(grads[True][1]))
+    eps = 1e-5
+    fd = [(float(plain[None](lam0 * (1 + eps * e))) - float(plain[None](lam0 * (1 - eps * e)))) / (2 * eps * float(lam0[k]))
+          for k, e in enumerate(jnp.eye(2))]  # fmt: skip
+    np.testing.assert_allclose(np.asarray(grads[None][1]), fd, rtol=1e-4)
+
+
 def _vdp_rhs(t_start, t_stop):
     return lambda t, z: jnp.stack([z[1], 2.0 * (1.0 - z[0] ** 2) * z[1] - z[0] + jnp.sin(t)])
 
