@@ -92,10 +92,10 @@ def _stages_by_use(step_rhs, z0, t0, t1, ts, jumps, checkpoints, kw) -> Result:
     """The checkpointed loop with unrolled stages when it is run, and with rolled ones when it is
     differentiated in reverse mode (a custom VJP whose forward pass is the rolled loop's `jax.vjp`).
 
-    Why: unrolled stages make the fastest plain solve (a rolled M0 solve runs ~1.6x longer), while
+    Why: unrolled stages make the fastest plain solve (a rolled M0 solve runs 1.3-1.6x longer), while
     the backward pass of unrolled stages holds the transposes of every stage (8 for Rodas5P): the
-    first reverse gradient of an M0 solve compiled in ~23 s against ~12 s rolled, and ran 1.2x
-    longer (docs/performance.md "Compile time"). The two loops differ by rounding only (a step
+    first reverse gradient of an M0 solve compiles about twice as long as with rolled stages, and
+    runs longer too (bench/stage_forms.py, bench/compile_time.py; docs/performance.md "Compile time"). The two loops differ by rounding only (a step
     sequence may part where a rounding tips an acceptance): the value a `jax.value_and_grad`
     returns is the rolled loop's."""
     solver = kw.get("solver") or Rodas5P()

@@ -229,7 +229,7 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
         rolled_stages: the stages as one loop over the tableau's rows (``True``), or unrolled
             (``False``), or ``None`` (the default): chosen by use. Unrolled stages fuse with the
             vector field into one kernel per stage (the fastest plain solve: a rolled M0 solve
-            runs ~1.6x longer); rolled ones put the vector field and its derivatives into the
+            runs 1.3-1.6x longer); rolled ones put the vector field and its derivatives into the
             compiled program once instead of once per stage, so derivatives compile about twice
             as fast and, in reverse mode, also run faster. ``None`` is therefore rolled under
             forward-mode AD (the fused loop with ``adjoint="forward"``) and under reverse-mode AD

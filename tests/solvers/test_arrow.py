@@ -27,21 +27,31 @@ def _arrow_matrix(sp: Sparsity, seed: int, diag: float, lanes: int = 8):
     return rng.normal(size=(lanes, *P.shape)) * P + diag * np.eye(P.shape[0])
 
 
+def _permuted(sp: Sparsity, perm: np.ndarray) -> Sparsity:
+    """``sp`` with its states reordered: state ``perm[i]`` becomes state i."""
+    where = np.argsort(perm)
+    return Sparsity(sp.pattern[np.ix_(perm, perm)], sp.color[perm], border=tuple(int(where[b]) for b in sp.border))
+
+
 @functools.cache
-def _arrow_fn(metered: bool):
-    """(sparsity, jitted vmapped `arrow_inverse`), compiled once per pattern."""
-    sp = M0_SPARSITY.with_rows_like(13, 4) if metered else M0_SPARSITY
+def _arrow_fn(variant: str):
+    """(sparsity, jitted vmapped `arrow_inverse`), compiled once per pattern: M0's, the metered one
+    (20 states, the meters join the border), or M0's with its states shuffled (blocks and border
+    interleaved: the inverse permutes into block order and back)."""
+    sp = {"m0": M0_SPARSITY, "metered": M0_SPARSITY.with_rows_like(13, 4),
+          "shuffled": _permuted(M0_SPARSITY, np.random.default_rng(3).permutation(16))}[variant]  # fmt: skip
     return sp, jax.jit(jax.vmap(lambda w: arrow_inverse(w, sp.blocks, np.asarray(sp.border))))
 
 
-@settings(max_examples=20)
-@given(seed=st.integers(0, 2**31 - 1), diag=st.floats(0.5, 1e4), metered=st.booleans())
-def test_arrow_inverse_is_the_inverse(seed, diag, metered):
-    """Against LAPACK's dense inverse (numpy), on M0's pattern and on the metered one (20 states:
-    the four meters join the border), for diagonal shifts from below the entries' scale (no
-    dominance) to a stiff step's. Caught: a block's Schur term with the wrong sign or block order
-    (errors of order 1), the bottom-left block without S^-1."""
-    sp, fn = _arrow_fn(metered)
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), diag=st.floats(0.5, 1e4), variant=st.sampled_from(["m0", "metered", "shuffled"]))
+def test_arrow_inverse_is_the_inverse(seed, diag, variant):
+    """Against LAPACK's dense inverse (numpy), on M0's pattern, on the metered one (20 states: the
+    four meters join the border) and on M0's with its states shuffled, for diagonal shifts from
+    below the entries' scale (no dominance) to a stiff step's. Caught: a block's Schur term with
+    the wrong sign or block order (errors of order 1), the bottom-left block without S^-1, the
+    permutation back into the states' order left out."""
+    sp, fn = _arrow_fn(variant)
     W = _arrow_matrix(sp, seed, diag)
     got = np.asarray(fn(jnp.asarray(W)))
     ref = np.linalg.inv(W)
@@ -68,9 +78,7 @@ def _auto_fn(meters: str):
     """(sparsity, jitted vmapped `auto_inverse`): M0, or M0 with four meters last (the env's) or first."""
     sp = M0_SPARSITY if meters == "none" else M0_SPARSITY.with_rows_like(13, 4)
     if meters == "first":
-        perm = np.r_[16:20, 0:16]
-        where = np.argsort(perm)
-        sp = Sparsity(sp.pattern[np.ix_(perm, perm)], sp.color[perm], border=tuple(int(where[b]) for b in sp.border))
+        sp = _permuted(sp, np.r_[16:20, 0:16])
     return sp, jax.jit(jax.vmap(lambda w: auto_inverse(w, sp)))
 
 
