@@ -89,15 +89,7 @@ def integrate(step_rhs: Callable, z0, t0, t1, ts, jumps, *, kind: str = "lax", c
 
 
 def _stages_by_use(step_rhs, z0, t0, t1, ts, jumps, checkpoints, kw) -> Result:
-    """The checkpointed loop with unrolled stages when it is run, and with rolled ones when it is
-    differentiated in reverse mode (a custom VJP whose forward pass is the rolled loop's `jax.vjp`).
-
-    Why: unrolled stages make the fastest plain solve (a rolled M0 solve runs 1.3-1.6x longer), while
-    the backward pass of unrolled stages holds the transposes of every stage (8 for Rodas5P): the
-    first reverse gradient of an M0 solve compiles about twice as long as with rolled stages, and
-    runs longer too (bench/stage_forms.py, bench/compile_time.py; docs/performance.md "Compile time"). The two loops differ by rounding only (a step
-    sequence may part where a rounding tips an acceptance): the value a `jax.value_and_grad`
-    returns is the rolled loop's."""
+    """The checkpointed loop of `integrate` with its stages chosen by use (`stages_by_use`)."""
     solver = kw.get("solver") or Rodas5P()
     dtype = jnp.result_type(z0, float)
     t_ex = jnp.zeros((), dtype)
@@ -112,32 +104,54 @@ def _stages_by_use(step_rhs, z0, t0, t1, ts, jumps, checkpoints, kw) -> Result:
         lp = loop(lambda a, b: lambda t, z: field(a, b, t, z), z0, t0, t1, ts, jumps, kind="checkpointed", **opts)
         return run(lp, "checkpointed", checkpoints)
 
+    return stages_by_use(solve_with, (field, z0, t0, t1, ts, jumps, dyn))
+
+
+def stages_by_use(solve_with: Callable, operands):
+    """``solve_with(False, operands)`` (unrolled stages) when it is run, and its twin
+    ``solve_with(True, operands)`` (rolled stages) when it is differentiated in reverse mode: a
+    custom VJP whose forward pass is the rolled twin's `jax.vjp`; ``operands`` a pytree (its
+    array leaves are what can be differentiated). The default of `AbstractRosenbrock.rolled_stages`
+    under the checkpointed loop (`integrate`, `epcjax.solve`).
+
+    Why: unrolled stages make the fastest plain solve (a rolled M0 solve runs 1.3-1.6x longer),
+    while the backward pass of unrolled stages holds the transposes of every stage (8 for
+    Rodas5P): the first reverse gradient of an M0 solve compiles about twice as long as with
+    rolled stages, and runs longer too (bench/stage_forms.py, bench/compile_time.py;
+    docs/performance.md "Compile time"). The two differ by rounding only (a step sequence may
+    part where a rounding tips an acceptance): the value a `jax.value_and_grad` returns is the
+    rolled twin's. Under a jit that is differentiated afterwards, both are traced (the primal
+    when the jit is traced, the twin when it is differentiated); called under `jax.grad`
+    directly, only the twin is."""
+
     @eqx.filter_custom_vjp
     def by_use(operands):
         return solve_with(False, operands)
 
-    out_struct = {}  # the output's shapes, recorded when the forward pass is traced
+    out_struct = {}  # the output's array shapes, recorded when the forward pass is traced
 
     def fwd(perturbed, operands):
         # only what the caller differentiates (not t0, t1, ts and the jumps unless it does)
         diff, fixed = eqx.partition(operands, perturbed)
         out, vjp = eqx.filter_vjp(lambda d: solve_with(True, eqx.combine(d, fixed)), diff)
-        out_struct["out"] = jax.eval_shape(lambda: out)
+        out_struct["out"] = jax.tree.map(lambda x: jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x))
+                                         if eqx.is_array(x) else None, out)  # fmt: skip
         return out, vjp
 
     def bwd(vjp, cotangent, perturbed, operands):
         del perturbed, operands
 
         def dense(c, like):  # an output the caller did not differentiate comes as None
-            inexact = jnp.issubdtype(like.dtype, jnp.inexact)
-            return jnp.zeros(like.shape, like.dtype) if c is None and inexact else (c if inexact else None)
+            if like is None or not jnp.issubdtype(like.dtype, jnp.inexact):
+                return None
+            return jnp.zeros(like.shape, like.dtype) if c is None else c
 
         cotangent = jax.tree.map(dense, cotangent, out_struct["out"], is_leaf=lambda x: x is None)
         return vjp(cotangent)[0]
 
     by_use.def_fwd(fwd)
     by_use.def_bwd(bwd)
-    return by_use((field, z0, t0, t1, ts, jumps, dyn))
+    return by_use(operands)
 
 
 def run(lp: Loop, kind: str = "lax", checkpoints: int | None = None) -> Result:

@@ -11,6 +11,8 @@ returned `Trajectory.path` says which loop ran.
 
 from __future__ import annotations
 
+import dataclasses
+
 import diffrax
 import jax.numpy as jnp
 
@@ -108,3 +110,22 @@ def solve_options(model, inputs, y0, t0, t1, ts, config, progress, event=None) -
 
 
 solve_jit = FilterJit(_solve_impl, options=solve_options)
+
+
+def solve_compiled(model, inputs, y0, t0, t1, ts, config: SolverConfig, progress: bool = False) -> Trajectory:
+    """`solve_jit`, with the stages of a Rosenbrock solver whose ``rolled_stages`` is ``None`` (the
+    default) under the checkpointed adjoint chosen by use outside the jit (`_fused.stages_by_use`):
+    unrolled when the solve is run, rolled when it is differentiated in reverse mode. Outside the
+    jit, a ``jax.grad`` of it traces only the rolled program (inside, `_fused.integrate` makes
+    the same choice after tracing both)."""
+    solver = config.solver
+    if (uses_fused_loop(config, progress) and config.adjoint != "forward" and isinstance(solver, AbstractRosenbrock)
+            and solver.rolled_stages is None):  # fmt: skip
+
+        def solve_with(rolled: bool, operands) -> Trajectory:
+            model, inputs, y0, t0, t1, ts, config = operands
+            config = dataclasses.replace(config, solver=dataclasses.replace(solver, rolled_stages=rolled))
+            return solve_jit(model, inputs, y0, t0, t1, ts, config, progress)
+
+        return _fused.stages_by_use(solve_with, (model, inputs, y0, t0, t1, ts, config))
+    return solve_jit(model, inputs, y0, t0, t1, ts, config, progress)

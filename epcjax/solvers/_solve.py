@@ -26,7 +26,7 @@ from ..models.base import HybridPlant, PlantModel
 from ..validation import is_concrete
 from ._config import SolverConfig
 from ._hybrid import solve_hybrid
-from ._integrate import solve_jit
+from ._integrate import solve_compiled
 from ._trajectory import Trajectory
 
 
@@ -96,7 +96,8 @@ def solve(
     if needs_hybrid(model):
         traj = solve_hybrid(model, inputs, y0, t0, t1, ts, config, progress=progress)
     else:
-        traj = solve_jit(model, inputs, y0, jnp.asarray(t0, dtype=float), jnp.asarray(t1, dtype=float), ts, config, progress)
+        traj = solve_compiled(model, inputs, y0, jnp.asarray(t0, dtype=float), jnp.asarray(t1, dtype=float), ts, config,
+                              progress)  # fmt: skip
     if throw:
         traj = traj.check(scenario)
     return traj

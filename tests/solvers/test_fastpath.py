@@ -260,6 +260,33 @@ def test_default_stages_unrolled_when_run_and_rolled_when_differentiated():
     np.testing.assert_allclose(np.asarray(grads[None][1]), fd, rtol=1e-4)
 
 
+def test_a_gradient_of_a_solve_traces_only_the_rolled_loop(monkeypatch):
+    """`jax.grad` of `epcjax.solve` with the default solver traces the fused loop once, with rolled
+    stages (the first gradient's tracing time), and a plain jitted solve once, unrolled: the
+    choice is made outside the solve's own jit. Caught: the choice made inside it only (both
+    loops traced under the gradient)."""
+    from epcjax.solvers import _fused
+
+    traced, loop = [], _fused.loop
+    monkeypatch.setattr(_fused, "loop", lambda *a, **kw: traced.append(kw["solver"].rolled_stages) or loop(*a, **kw))
+    m1 = epcjax.make_model("m1")
+    setup = epcjax.get_scenario("clutching").setup("m1")
+
+    def loss(a):
+        p = epcjax.params.replace(m1.params, A_pst=a)
+        cfg = epcjax.SolverConfig(max_steps=4321)  # a static setting of no other test: a fresh trace
+        tr = epcjax.solve(eqx.tree_at(lambda m: m.params, m1, p), setup.inputs, setup.y0, 0.02, n_save=5, config=cfg,
+                          throw=False)  # fmt: skip
+        return jnp.sum(tr.y)
+
+    a0 = float(epcjax.params.get(m1.params, "A_pst"))
+    jax.jit(jax.grad(loss)).lower(a0)
+    assert traced == [True]
+    traced.clear()
+    jax.jit(loss).lower(a0)
+    assert traced == [False]
+
+
 def _vdp_rhs(t_start, t_stop):
     return lambda t, z: jnp.stack([z[1], 2.0 * (1.0 - z[0] ** 2) * z[1] - z[0] + jnp.sin(t)])
 
