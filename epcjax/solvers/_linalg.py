@@ -8,6 +8,9 @@ elementwise arithmetic over the lanes.
 
 from __future__ import annotations
 
+from typing import Callable
+
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -99,22 +102,49 @@ def arrow_inverse(W, blocks: np.ndarray, border: np.ndarray):
     return out.at[border[:, None], border[None, :]].set(Si)
 
 
+def with_inverse_derivative(inverse: Callable):
+    """``inverse`` (a function ``W -> W^-1``) differentiated as an inverse, d(W^-1) = -W^-1 dW W^-1
+    (two matmuls), instead of through its closed-form arithmetic. Why: the adjugates' derivative
+    is a large program: with it, the first reverse gradient of an M0 solve compiled ~1.4x longer
+    than with LAPACK's inverse (whose derivative JAX forms this way too)."""
+
+    @jax.custom_jvp
+    def inv(W):
+        return inverse(W)
+
+    @inv.defjvp
+    def _jvp(primals, tangents):
+        (W,), (dW,) = primals, tangents
+        Wi = inv(W)
+        return Wi, -(Wi @ dW @ Wi)
+
+    return inv
+
+
 def auto_inverse(W, sparsity=None):
     """W^-1 in the cheapest exact form that the size and the `Sparsity` allow (``linear_solver=
-    "auto"``), or ``None`` above `INV_MAX_N` states (an LU then): in closed form up to
-    `SMALL_MAX_N` states (M1, M2, the split scheme's valve blocks); by blocks where states feed
-    no rate (`quadrature_inverse`: the split scheme's chamber block with its meters, the metered
-    M0), with the rest inverted here again; block by block where the sparsity declares an arrow
+    "auto"``), differentiated as an inverse (`with_inverse_derivative`), or ``None`` above
+    `INV_MAX_N` states without a structure (an LU then): in closed form up to `SMALL_MAX_N` states
+    (M1, M2, the split scheme's valve blocks); by blocks where states feed no rate
+    (`quadrature_inverse`: the split scheme's chamber block with its meters, the metered M0), with
+    the rest inverted in the same way; block by block where the sparsity declares an arrow
     (`arrow_inverse`: M0, 1.5x a batch and a single solve against LAPACK's 16x16); else LAPACK's."""
-    n = W.shape[-1]
+    form = _auto_form(W.shape[-1], sparsity)
+    return None if form is None else with_inverse_derivative(form)(W)
+
+
+def _auto_form(n: int, sparsity) -> Callable | None:
+    """`auto_inverse`'s choice for an n x n W with this sparsity: a function W -> W^-1, or None."""
     if n <= SMALL_MAX_N:
-        return small_inverse(W)
+        return small_inverse
     if sparsity is not None and sparsity.quadrature:
-        rest = sparsity.without(sparsity.quadrature)
-        return quadrature_inverse(W, sparsity.quadrature, inner=lambda A: auto_inverse(A, rest))
+        quadrature = sparsity.quadrature
+        inner = _auto_form(n - len(quadrature), sparsity.without(quadrature))
+        return lambda W: quadrature_inverse(W, quadrature, inner=inner)
     if sparsity is not None and sparsity.border is not None:
-        return arrow_inverse(W, sparsity.blocks, np.asarray(sparsity.border))
-    return jnp.linalg.inv(W) if n <= INV_MAX_N else None
+        blocks, border = sparsity.blocks, np.asarray(sparsity.border)
+        return lambda W: arrow_inverse(W, blocks, border)
+    return jnp.linalg.inv if n <= INV_MAX_N else None
 
 
 def quadrature_inverse(W, quadrature: tuple, inner=None):
@@ -124,7 +154,7 @@ def quadrature_inverse(W, quadrature: tuple, inner=None):
         W = [[W_RR, 0], [W_QR, D]],   W^-1 = [[W_RR^-1, 0], [-D^-1 W_QR W_RR^-1, D^-1]],
 
     D = W_QQ diagonal (I / (h gamma)). W_RR is inverted by ``inner(W_RR)`` if given (`auto_inverse`
-    passes itself), else in closed form up to `SMALL_MAX_N` states (`small_inverse`), else by
+    passes its choice for the rest), else in closed form up to `SMALL_MAX_N` states (`small_inverse`), else by
     LAPACK. Why by hand: no library inverts this structure inside a
     jitted, vmapped step; on M0's chamber block with its four meters (8 states) it replaces
     LAPACK's 8x8 inverse by a closed-form 4x4 (docs/performance.md)."""
@@ -132,8 +162,9 @@ def quadrature_inverse(W, quadrature: tuple, inner=None):
     quad = np.asarray(quadrature)
     rest = np.setdiff1d(np.arange(n), quad)
     A = W[rest[:, None], rest[None, :]]
-    Ai = inner(A) if inner is not None else None
-    if Ai is None:
+    if inner is not None:
+        Ai = inner(A)
+    else:
         Ai = small_inverse(A) if rest.size <= SMALL_MAX_N else jnp.linalg.inv(A)
     dq = 1.0 / W[quad, quad]
     lower = -dq[:, None] * (W[quad[:, None], rest[None, :]] @ Ai)

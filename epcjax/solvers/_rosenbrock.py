@@ -33,7 +33,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ..models.base import Sparsity
-from ._linalg import arrow_inverse, auto_inverse
+from ._linalg import arrow_inverse, auto_inverse, with_inverse_derivative
 
 
 class Tableau(NamedTuple):
@@ -336,7 +336,7 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
             if sparsity is None or sparsity.border is None:
                 raise ValueError(f"{type(self).__name__}(linear_solver='arrow') needs a Sparsity with a border "
                                  f"(an arrow structure, as M0 declares), got {sparsity!r}")  # fmt: skip
-            Wi = arrow_inverse(W, sparsity.blocks, np.asarray(sparsity.border))
+            Wi = with_inverse_derivative(lambda w: arrow_inverse(w, sparsity.blocks, np.asarray(sparsity.border)))(W)
         elif self.linear_solver == "auto":
             Wi = auto_inverse(W, sparsity)
         elif self.linear_solver == "inverse":

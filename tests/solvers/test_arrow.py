@@ -100,6 +100,25 @@ def test_the_default_inverse_of_m0_is_exact_and_structured(seed, log_shift, mete
     assert not prims & {"lu", "triangular_solve", "custom_linear_solve"}, prims
 
 
+@pytest.mark.parametrize("meters", ["none", "last"])
+def test_the_default_inverse_is_differentiated_as_an_inverse(meters):
+    """Forward and reverse derivatives of the default inverse (M0, metered M0): d(W^-1) =
+    -W^-1 dW W^-1 and its transpose, against numpy on random W and directions (the rule that
+    replaces the derivative of the closed forms' arithmetic: same values, a smaller program).
+    Caught: the tangent's sign, the factors in the wrong order (W^-1 dW W^-1 is not symmetric)."""
+    sp, _ = _auto_fn(meters)
+    rng = np.random.default_rng(7)
+    W = _arrow_matrix(sp, 7, 30.0, lanes=1)[0]
+    dW = rng.normal(size=W.shape) * (sp.pattern | np.eye(W.shape[0], dtype=bool))
+    G = rng.normal(size=W.shape)
+    Wi = np.linalg.inv(W)
+    fn = jax.jit(lambda w: auto_inverse(w, sp))
+    _, tangent = jax.jvp(fn, (jnp.asarray(W),), (jnp.asarray(dW),))
+    np.testing.assert_allclose(np.asarray(tangent), -Wi @ dW @ Wi, rtol=1e-9, atol=1e-12 * np.abs(Wi).max() ** 2)
+    (cot,) = jax.vjp(fn, jnp.asarray(W))[1](jnp.asarray(G))
+    np.testing.assert_allclose(np.asarray(cot), -Wi.T @ G @ Wi.T, rtol=1e-9, atol=1e-12 * np.abs(Wi).max() ** 2)
+
+
 def testsmall_inverses_in_closed_form():
     rng = np.random.default_rng(1)
     for b in (1, 2, 3, 4):
