@@ -12,14 +12,19 @@ unrolled stages, medians. Also: the first call of each (compile and one run, one
 persistent cache, so later entries may reuse nothing but JAX's in-process caches of other
 programs), and the agreement of the values and gradients.
 
-Target (the reason for the default): the default runs a plain solve as fast as the unrolled
-stages and a gradient at most as slowly as the rolled ones. Writes bench/results/stage_forms.{json,md}.
+Target (the reason for the default): the default's plain solve compiles to the unrolled stages'
+program (the instructions of XLA's optimised programs compared, names and source locations
+stripped), so that it runs as fast, and its gradient is the rolled stages' bit for bit (a custom
+VJP around the rolled loop's: the program differs in its bookkeeping, the arithmetic does not);
+the timings show what that is worth.
+Writes bench/results/stage_forms.{json,md}.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import re
 import time
 
 os.environ.setdefault("EPCJAX_COMPILE_CACHE", "0")  # first calls compile here, not load
@@ -56,9 +61,19 @@ def functions(t1: float, tol: float) -> dict:
     return fns
 
 
+def instructions(fn, *args) -> str:
+    """The instructions of ``fn``'s optimised program (XLA's HLO), without names, source locations
+    and stack frames: equal strings are the same compiled program."""
+    text = fn.lower(*args).compile().as_text()
+    text = re.sub(r", metadata=\{[^}]*\}|, stack_frame_id=\d+", "", text)
+    text = re.sub(r"[\w.\-]+\.\d+", "X", text)
+    return "\n".join(line for line in text.splitlines() if " = " in line and not re.match(r"^\s*\d+ ", line))
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--rounds", type=int, default=7)
+    ap.add_argument("--rounds", type=int, default=11)
+    ap.add_argument("--calls", type=int, default=5, help="plain solves per round (their median counts)")
     ap.add_argument("--t1", type=float, default=1.4)
     ap.add_argument("--tol", type=float, default=2e-6)
     args = ap.parse_args(argv)
@@ -75,9 +90,12 @@ def main(argv=None) -> dict:
     walls = {key: [] for key in fns}
     for rnd in range(args.rounds):
         for key, fn in fns.items():
-            t = time.perf_counter()
-            jax.block_until_ready(fn(lam0))
-            walls[key].append(time.perf_counter() - t)
+            calls = []
+            for _ in range(args.calls if key[1] == "plain" else 1):
+                t = time.perf_counter()
+                jax.block_until_ready(fn(lam0))
+                calls.append(time.perf_counter() - t)
+            walls[key].append(float(np.median(calls)))
         print(f"round {rnd}: " + ", ".join(f"{k[0]} {k[1]} {v[-1]:.3f} s" for k, v in walls.items()), flush=True)
     med = {f"{k[0]}_{k[1]}": float(np.median(v)) for k, v in walls.items()}
     ratio = {f"{k[0]}_{k[1]}": float(np.median(np.asarray(v) / np.asarray(walls["unrolled", k[1]])))
@@ -90,8 +108,11 @@ def main(argv=None) -> dict:
         "rolled_vs_unrolled_value_rel": abs(v["rolled"] - v["unrolled"]) / abs(v["unrolled"]),
         "rolled_vs_unrolled_grad_rel": float(np.max(np.abs(g["rolled"] - g["unrolled"]) / np.abs(g["unrolled"]))),
     }
-    target = ratio["default_plain"] <= 1.05 and ratio["default_grad"] <= 1.05 * ratio["rolled_grad"]
-    payload = {"machine": mach, "t1": args.t1, "tol": args.tol, "rounds": args.rounds, "walls": {f"{k[0]}_{k[1]}": w for k, w in walls.items()},
+    same = {"plain_is_unrolled": instructions(fns["default", "plain"], lam0) == instructions(fns["unrolled", "plain"], lam0),
+            "grad_is_rolled": instructions(fns["default", "grad"], lam0) == instructions(fns["rolled", "grad"], lam0)}  # fmt: skip
+    agree |= same
+    target = same["plain_is_unrolled"] and agree["default_grad_equals_rolled"]
+    payload = {"machine": mach, "t1": args.t1, "tol": args.tol, "rounds": args.rounds, "calls": args.calls, "walls": {f"{k[0]}_{k[1]}": w for k, w in walls.items()},
                "median_s": med, "ratio_vs_unrolled": ratio, "first_call_s": {f"{k[0]}_{k[1]}": t for k, t in first.items()},
                "agreement": agree, "target_met": bool(target)}  # fmt: skip
     rows = [f"| {form} (`rolled_stages={FORMS[form]}`) | {med[form + '_plain']:.3f} ({ratio[form + '_plain']:.2f}) | "
@@ -102,7 +123,8 @@ def main(argv=None) -> dict:
         f"{mach['cpu']}, {mach['cores']} cores (shared), load {mach['load_avg_1min']}, {mach['date']}. "
         f"`python bench/stage_forms.py`: `clutching` on M0 to {args.t1} s (1401 points), Rodas5P at {args.tol:g}, "
         f"default checkpointed adjoint; {args.rounds} rounds, each contender once per round; medians, and in "
-        f"brackets the median of the per-round ratios to the unrolled stages. First calls: compile and one run, "
+        f"brackets the median of the per-round ratios to the unrolled stages (a plain solve: the median of "
+        f"{args.calls} calls per round). First calls: compile and one run, "
         f"in this order in one process, no persistent cache.", "",
         "| stages | plain solve [s] | value_and_grad, 6 params [s] | first call: plain / grad [s] |",
         "|---|---|---|---|", *rows, "",
@@ -110,8 +132,11 @@ def main(argv=None) -> dict:
         f"its gradient equals the rolled one's bit for bit: {agree['default_grad_equals_rolled']}. Rolled against "
         f"unrolled stages (rounding, and step sequences that part where a rounding tips an acceptance): value "
         f"{agree['rolled_vs_unrolled_value_rel']:.1e}, gradient {agree['rolled_vs_unrolled_grad_rel']:.1e} (relative).", "",
-        f"- the default as fast as the unrolled stages run (<= 1.05x) and differentiated as fast as the rolled "
-        f"ones (<= 1.05x theirs): {'met' if target else 'NOT met'}",
+        f"The default's optimised programs (XLA's instructions, names and source locations stripped): the "
+        f"unrolled stages' for the plain solve: {same['plain_is_unrolled']}; the rolled stages' for the gradient: "
+        f"{same['grad_is_rolled']} (a custom VJP around the rolled loop's `jax.vjp`).", "",
+        f"- the default compiles to the unrolled stages' program when run, and its gradient is the rolled "
+        f"stages' bit for bit: {'met' if target else 'NOT met'}",
     ])  # fmt: skip
     write("stage_forms", payload, table)
     return payload
