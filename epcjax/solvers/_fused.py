@@ -81,11 +81,19 @@ def integrate(step_rhs: Callable, z0, t0, t1, ts, jumps, *, kind: str = "lax", c
 
     A solver with ``rolled_stages=None`` (the default) under ``kind="checkpointed"`` runs with its
     stages unrolled, except under reverse-mode AD, which differentiates the same loop with rolled
-    stages (`_stages_by_use`)."""
-    solver = kw.get("solver")
-    if kind == "checkpointed" and (solver is None or solver.rolled_stages is None):
+    stages (`_stages_by_use`), unless it is a W-method (`rolled_under_reverse`)."""
+    solver = kw.get("solver") or Rodas5P()
+    if kind == "checkpointed" and rolled_under_reverse(solver):
         return _stages_by_use(step_rhs, z0, t0, t1, ts, jumps, checkpoints, kw)
     return run(loop(step_rhs, z0, t0, t1, ts, jumps, kind=kind, **kw), kind, checkpoints)
+
+
+def rolled_under_reverse(solver: AbstractRosenbrock) -> bool:
+    """Whether reverse-mode AD differentiates ``solver``'s loop with rolled stages (`stages_by_use`):
+    ``rolled_stages=None`` and not a W-method. A W-method holds its Jacobian for AD, so its
+    backward pass is small: rolled, ROS34PW2's first M0 gradient compiled no faster (0.97-1.07x)
+    and ran 1.24x longer (docs/performance.md "Compile time")."""
+    return solver.rolled_stages is None and not solver.tableau.w_method
 
 
 def _stages_by_use(step_rhs, z0, t0, t1, ts, jumps, checkpoints, kw) -> Result:

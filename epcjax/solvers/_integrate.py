@@ -114,13 +114,14 @@ solve_jit = FilterJit(_solve_impl, options=solve_options)
 
 def solve_compiled(model, inputs, y0, t0, t1, ts, config: SolverConfig, progress: bool = False) -> Trajectory:
     """`solve_jit`, with the stages of a Rosenbrock solver whose ``rolled_stages`` is ``None`` (the
-    default) under the checkpointed adjoint chosen by use outside the jit (`_fused.stages_by_use`):
+    default; not a W-method, `_fused.rolled_under_reverse`) under the checkpointed adjoint chosen by
+    use outside the jit (`_fused.stages_by_use`):
     unrolled when the solve is run, rolled when it is differentiated in reverse mode. Outside the
     jit, a ``jax.grad`` of it traces only the rolled program (inside, `_fused.integrate` makes
     the same choice after tracing both)."""
     solver = config.solver
     if (uses_fused_loop(config, progress) and config.adjoint != "forward" and isinstance(solver, AbstractRosenbrock)
-            and solver.rolled_stages is None):  # fmt: skip
+            and _fused.rolled_under_reverse(solver)):  # fmt: skip
 
         def solve_with(rolled: bool, operands) -> Trajectory:
             model, inputs, y0, t0, t1, ts, config = operands

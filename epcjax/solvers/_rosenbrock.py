@@ -232,10 +232,10 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
             runs 1.3-1.6x longer); rolled ones put the vector field and its derivatives into the
             compiled program once instead of once per stage, so derivatives compile about twice
             as fast and, in reverse mode, also run faster. ``None`` is therefore rolled under
-            forward-mode AD (the fused loop with ``adjoint="forward"``) and under reverse-mode AD
-            of the default checkpointed loop (a custom VJP: run, the loop is unrolled;
-            differentiated, its rolled twin; the two differ by rounding), unrolled otherwise
-            (docs/performance.md "Compile time").
+            forward-mode AD (the fused loop with ``adjoint="forward"``) and, except for a W-method
+            (whose backward pass is small), under reverse-mode AD of the default checkpointed
+            loop (a custom VJP: run, the loop is unrolled; differentiated, its rolled twin; the
+            two differ by rounding), unrolled otherwise (docs/performance.md "Compile time").
 
     The state must be a 1-D array. The Jacobian is by forward differences, not by AD: the
     step's derivatives then need no second derivatives of f (and for a W-method, whose order

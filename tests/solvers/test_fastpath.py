@@ -260,11 +260,13 @@ def test_default_stages_unrolled_when_run_and_rolled_when_differentiated():
     np.testing.assert_allclose(np.asarray(grads[None][1]), fd, rtol=1e-4)
 
 
-def test_a_gradient_of_a_solve_traces_only_the_rolled_loop(monkeypatch):
-    """`jax.grad` of `epcjax.solve` with the default solver traces the fused loop once, with rolled
-    stages (the first gradient's tracing time), and a plain jitted solve once, unrolled: the
-    choice is made outside the solve's own jit. Caught: the choice made inside it only (both
-    loops traced under the gradient)."""
+@pytest.mark.parametrize("solver, under_grad", [(epcjax.Rodas5P, True), (epcjax.ROS34PW2, False)])
+def test_a_gradient_of_a_solve_traces_one_loop(monkeypatch, solver, under_grad):
+    """`jax.grad` of `epcjax.solve` traces the fused loop once: with rolled stages for Rodas5P (the
+    first gradient's tracing and compile time), unrolled for the W-method ROS34PW2 (its backward
+    pass is small, and rolled stages run longer); a plain jitted solve once, unrolled. The choice
+    is made outside the solve's own jit. Caught: the choice made inside it only (both loops traced
+    under the gradient), the W-method rolled."""
     from epcjax.solvers import _fused
 
     traced, loop = [], _fused.loop
@@ -274,14 +276,14 @@ def test_a_gradient_of_a_solve_traces_only_the_rolled_loop(monkeypatch):
 
     def loss(a):
         p = epcjax.params.replace(m1.params, A_pst=a)
-        cfg = epcjax.SolverConfig(max_steps=4321)  # a static setting of no other test: a fresh trace
+        cfg = epcjax.SolverConfig(solver=solver(), max_steps=4321)  # a static setting of no other test: a fresh trace
         tr = epcjax.solve(eqx.tree_at(lambda m: m.params, m1, p), setup.inputs, setup.y0, 0.02, n_save=5, config=cfg,
                           throw=False)  # fmt: skip
         return jnp.sum(tr.y)
 
     a0 = float(epcjax.params.get(m1.params, "A_pst"))
     jax.jit(jax.grad(loss)).lower(a0)
-    assert traced == [True]
+    assert traced == [under_grad]
     traced.clear()
     jax.jit(loss).lower(a0)
     assert traced == [False]
