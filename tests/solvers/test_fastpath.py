@@ -264,13 +264,19 @@ def test_default_stages_unrolled_when_run_and_rolled_when_differentiated():
 def test_a_gradient_of_a_solve_traces_one_loop(monkeypatch, solver, under_grad):
     """`jax.grad` of `epcjax.solve` traces the fused loop once: with rolled stages for Rodas5P (the
     first gradient's tracing and compile time), unrolled for the W-method ROS34PW2 (its backward
-    pass is small, and rolled stages run longer); a plain jitted solve once, unrolled. The choice
+    pass is small, and rolled stages run longer); a plain jitted solve unrolled (for ROS34PW2 the
+    same trace as the gradient's: its solve's jit is not traced again). The choice
     is made outside the solve's own jit. Caught: the choice made inside it only (both loops traced
     under the gradient), the W-method rolled."""
     from epcjax.solvers import _fused
 
     traced, loop = [], _fused.loop
-    monkeypatch.setattr(_fused, "loop", lambda *a, **kw: traced.append(kw["solver"].rolled_stages) or loop(*a, **kw))
+    def spy(*a, **kw):  # the stages the loop runs (None: rolled only under forward-mode AD)
+        rolled = kw["solver"].rolled_stages
+        traced.append(kw.get("kind") == "lax" if rolled is None else rolled)
+        return loop(*a, **kw)
+
+    monkeypatch.setattr(_fused, "loop", spy)
     m1 = epcjax.make_model("m1")
     setup = epcjax.get_scenario("clutching").setup("m1")
 
@@ -286,7 +292,7 @@ def test_a_gradient_of_a_solve_traces_one_loop(monkeypatch, solver, under_grad):
     assert traced == [under_grad]
     traced.clear()
     jax.jit(loss).lower(a0)
-    assert traced == [False]
+    assert traced == ([False] if under_grad else [])  # ROS34PW2: the gradient's trace of the solve serves
 
 
 def _vdp_rhs(t_start, t_stop):
