@@ -366,16 +366,17 @@ def _env_and_compile_targets(ep, ct, tp, bm=None) -> list[str]:
                              r["ratio_vs_cvodes"], 10.0))  # fmt: skip
     if bm:  # side by side, round-robin (bench/batch_m0.py); else the throughput run's row
         r = bm["ratio_vs_cvodes"]
-        best = max((k for k in ("epcjax_batch", "epcjax_batch_arrow") if k in r), key=lambda k: r[k])
+        best = "epcjax_batch"
         acc = ""
         if bm.get("matched_cvodes"):  # median of the per-round ratios, from the rounds' walls
             w, m = bm["walls"], bm["matched_cvodes"]
             ratios = [(bm["batch"] / a) / (bm["loop"] / c) for a, c in zip(w[best], w[m])]
             acc = f"; {statistics.median(ratios):.2f}x the loop as accurate ({m})"
-        how = ", `linear_solver=\"arrow\"`" if best.endswith("arrow") else ""
+        lapack = bm["runs_per_s"].get("epcjax_batch_lapack")
+        how = f", {bm['arrow']['batch_speedup']:.2f}x LAPACK's inverse ({lapack:.3g})" if lapack else ""
         rows.append((f"vmapped M0, {bm['batch']} lanes >= 10x a CVODES loop of solves",
                      f"CVODES loop at {bm['base'].split('@')[1]}: {bm['runs_per_s'][bm['base']]:.3g} runs/s",
-                     f"{bm['runs_per_s'][best]:.3g} runs/s{how} (default {bm['runs_per_s']['epcjax_batch']:.3g}; lane error "
+                     f"{bm['runs_per_s'][best]:.3g} runs/s{how} (lane error "
                      f"{bm['lane_error'][best]['max']:.1e}{acc})", r[best], 10.0))  # fmt: skip
     elif tp and "m0" in tp.get("models", {}):
         e = tp["models"]["m0"]
@@ -390,7 +391,7 @@ def _env_and_compile_targets(ep, ct, tp, bm=None) -> list[str]:
             if "first_process" not in r:
                 continue
             a, b = r["first_process"], r["second_process"]
-            if r["what"] in ("sensitivity", "gradient", "jacfwd", "grad", "grad_rolled"):
+            if r["what"] in ("sensitivity", "gradient", "jacfwd", "grad"):  # the default solver's
                 rows.append((f"first compile <= 15 s: {r['entry']}", "-", f"{a['compile_s']:.1f} s", None,
                              a["compile_s"] <= 15.0))  # fmt: skip
             rows.append((f"nothing compiled in a second process: {r['entry']}", "-",
