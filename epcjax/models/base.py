@@ -121,9 +121,9 @@ class Sparsity:
         """The pattern of the other states (those of ``states`` removed, the rest in order), with
         the border that remains, or ``None`` where no arrow structure remains (for the
         `quadrature_inverse`'s rest: the metered M0's meters out, M0's arrow back)."""
-        keep = np.setdiff1d(np.arange(self.pattern.shape[0]), np.asarray(states, dtype=int))
         if self.border is None:
             return None
+        keep = np.setdiff1d(np.arange(self.pattern.shape[0]), np.asarray(states, dtype=int))
         where = {int(j): i for i, j in enumerate(keep)}
         border = tuple(where[b] for b in self.border if b in where)
         if not border:

@@ -84,21 +84,21 @@ def integrate(step_rhs: Callable, z0, t0, t1, ts, jumps, *, kind: str = "lax", c
     stages (`_stages_by_use`), unless it is a W-method (`rolled_under_reverse`)."""
     solver = kw.get("solver") or Rodas5P()
     if kind == "checkpointed" and rolled_under_reverse(solver):
-        return _stages_by_use(step_rhs, z0, t0, t1, ts, jumps, checkpoints, kw)
+        return _stages_by_use(step_rhs, z0, t0, t1, ts, jumps, checkpoints, solver, kw)
     return run(loop(step_rhs, z0, t0, t1, ts, jumps, kind=kind, **kw), kind, checkpoints)
 
 
 def rolled_under_reverse(solver: AbstractRosenbrock) -> bool:
     """Whether reverse-mode AD differentiates ``solver``'s loop with rolled stages (`stages_by_use`):
     ``rolled_stages=None`` and not a W-method. A W-method holds its Jacobian for AD, so its
-    backward pass is small: rolled, ROS34PW2's first M0 gradient compiled no faster (0.97-1.07x)
-    and ran 1.24x longer (docs/performance.md "Compile time")."""
+    backward pass is small, and unrolled it already compiles within the 15 s target: rolled,
+    ROS34PW2's M0 gradient ran 1.24x longer (9 rounds side by side) for a first call of 12.3
+    against 14.8 s (one process, one-off; docs/performance.md "Compile time")."""
     return solver.rolled_stages is None and not solver.tableau.w_method
 
 
-def _stages_by_use(step_rhs, z0, t0, t1, ts, jumps, checkpoints, kw) -> Result:
+def _stages_by_use(step_rhs, z0, t0, t1, ts, jumps, checkpoints, solver: AbstractRosenbrock, kw) -> Result:
     """The checkpointed loop of `integrate` with its stages chosen by use (`stages_by_use`)."""
-    solver = kw.get("solver") or Rodas5P()
     dtype = jnp.result_type(z0, float)
     t_ex = jnp.zeros((), dtype)
     # the vector field's closed-over arrays (parameters, inputs) as explicit leaves of the custom VJP
@@ -124,8 +124,8 @@ def stages_by_use(solve_with: Callable, operands):
 
     Why: unrolled stages make the fastest plain solve (a rolled M0 solve runs 1.3-1.6x longer),
     while the backward pass of unrolled stages holds the transposes of every stage (8 for
-    Rodas5P): the first reverse gradient of an M0 solve compiles about twice as long as with
-    rolled stages, and runs longer too (bench/stage_forms.py, bench/compile_time.py;
+    Rodas5P): the first reverse gradient of an M0 solve compiles 1.6-1.8x as long as with rolled
+    stages, and runs 1.06x as long (bench/stage_forms.py, bench/compile_time.py;
     docs/performance.md "Compile time"). The two differ by rounding only (a step sequence may
     part where a rounding tips an acceptance): the value a `jax.value_and_grad` returns is the
     rolled twin's. Under a jit that is differentiated afterwards, both are traced (the primal

@@ -119,9 +119,8 @@ def solve_compiled(model, inputs, y0, t0, t1, ts, config: SolverConfig, progress
     unrolled when the solve is run, rolled when it is differentiated in reverse mode. Outside the
     jit, a ``jax.grad`` of it traces only the rolled program (inside, `_fused.integrate` makes
     the same choice after tracing both)."""
-    solver = config.solver
-    if (uses_fused_loop(config, progress) and config.adjoint != "forward" and isinstance(solver, AbstractRosenbrock)
-            and _fused.rolled_under_reverse(solver)):  # fmt: skip
+    solver = config.solver  # a Rosenbrock solver wherever the fused loop runs
+    if uses_fused_loop(config, progress) and config.adjoint != "forward" and _fused.rolled_under_reverse(solver):
 
         def solve_with(rolled: bool, operands) -> Trajectory:
             model, inputs, y0, t0, t1, ts, config = operands

@@ -76,8 +76,8 @@ def arrow_inverse(W, blocks: np.ndarray, border: np.ndarray):
     Y_k = D_k^-1 B_k. The blocks are inverted in closed form (`small_inverse`), S too up to
     `SMALL_MAX_N` border states (M0's four), else by LAPACK (with pivoting). Why by hand: no
     library forms a structured inverse inside a jitted, vmapped step, and LAPACK's batched inverse
-    runs one small factorisation per lane (``jnp.linalg.inv``'s 16x16: ~9 us of M0's ~18 us
-    lane-step at 256 lanes; bench/batch_m0.py, docs/performance.md).
+    runs one small factorisation per lane (M0 at 256 lanes: ``jnp.linalg.inv``'s 16x16 6.5 us per
+    lane, this one 3.3 us, each timed alone; bench/batch_m0.py, docs/performance.md).
     The result is the full (n, n) inverse, so the stage solves stay one matvec each."""
     n = W.shape[-1]
     k, b = blocks.shape
@@ -142,9 +142,14 @@ def _auto_form(n: int, sparsity) -> Callable | None:
         inner = _auto_form(n - len(quadrature), sparsity.without(quadrature))
         return lambda W: quadrature_inverse(W, quadrature, inner=inner)
     if sparsity is not None and sparsity.border is not None:
-        blocks, border = sparsity.blocks, np.asarray(sparsity.border)
-        return lambda W: arrow_inverse(W, blocks, border)
+        return arrow_form(sparsity)
     return jnp.linalg.inv if n <= INV_MAX_N else None
+
+
+def arrow_form(sparsity) -> Callable:
+    """``W -> W^-1`` by `arrow_inverse` with the blocks and border that ``sparsity`` declares."""
+    blocks, border = sparsity.blocks, np.asarray(sparsity.border)
+    return lambda W: arrow_inverse(W, blocks, border)
 
 
 def quadrature_inverse(W, quadrature: tuple, inner=None):
@@ -154,18 +159,16 @@ def quadrature_inverse(W, quadrature: tuple, inner=None):
         W = [[W_RR, 0], [W_QR, D]],   W^-1 = [[W_RR^-1, 0], [-D^-1 W_QR W_RR^-1, D^-1]],
 
     D = W_QQ diagonal (I / (h gamma)). W_RR is inverted by ``inner(W_RR)`` if given (`auto_inverse`
-    passes its choice for the rest), else in closed form up to `SMALL_MAX_N` states (`small_inverse`), else by
-    LAPACK. Why by hand: no library inverts this structure inside a
+    passes its choice for the rest), else in closed form up to `SMALL_MAX_N` states
+    (`small_inverse`), else by LAPACK. Why by hand: no library inverts this structure inside a
     jitted, vmapped step; on M0's chamber block with its four meters (8 states) it replaces
     LAPACK's 8x8 inverse by a closed-form 4x4 (docs/performance.md)."""
     n = W.shape[-1]
     quad = np.asarray(quadrature)
     rest = np.setdiff1d(np.arange(n), quad)
     A = W[rest[:, None], rest[None, :]]
-    if inner is not None:
-        Ai = inner(A)
-    else:
-        Ai = small_inverse(A) if rest.size <= SMALL_MAX_N else jnp.linalg.inv(A)
+    inner = inner or (small_inverse if rest.size <= SMALL_MAX_N else jnp.linalg.inv)
+    Ai = inner(A)
     dq = 1.0 / W[quad, quad]
     lower = -dq[:, None] * (W[quad[:, None], rest[None, :]] @ Ai)
     # in the order (R, Q), then back to the states' order (static index arrays)

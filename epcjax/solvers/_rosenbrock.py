@@ -33,7 +33,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ..models.base import Sparsity
-from ._linalg import arrow_inverse, auto_inverse, with_inverse_derivative
+from ._linalg import arrow_form, auto_inverse, with_inverse_derivative
 
 
 class Tableau(NamedTuple):
@@ -230,8 +230,8 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
             (``False``), or ``None`` (the default): chosen by use. Unrolled stages fuse with the
             vector field into one kernel per stage (the fastest plain solve: a rolled M0 solve
             runs 1.3-1.6x longer); rolled ones put the vector field and its derivatives into the
-            compiled program once instead of once per stage, so derivatives compile about twice
-            as fast and, in reverse mode, also run faster. ``None`` is therefore rolled under
+            compiled program once instead of once per stage, so derivatives compile 1.6-3x as fast
+            and, in reverse mode, also run faster (0.94x). ``None`` is therefore rolled under
             forward-mode AD (the fused loop with ``adjoint="forward"``) and, except for a W-method
             (whose backward pass is small), under reverse-mode AD of the default checkpointed
             loop (a custom VJP: run, the loop is unrolled; differentiated, its rolled twin; the
@@ -336,7 +336,7 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
             if sparsity is None or sparsity.border is None:
                 raise ValueError(f"{type(self).__name__}(linear_solver='arrow') needs a Sparsity with a border "
                                  f"(an arrow structure, as M0 declares), got {sparsity!r}")  # fmt: skip
-            Wi = with_inverse_derivative(lambda w: arrow_inverse(w, sparsity.blocks, np.asarray(sparsity.border)))(W)
+            Wi = with_inverse_derivative(arrow_form(sparsity))(W)
         elif self.linear_solver == "auto":
             Wi = auto_inverse(W, sparsity)
         elif self.linear_solver == "inverse":
