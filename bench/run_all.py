@@ -4,7 +4,8 @@
 
 Runs, one after another in fresh processes (so that no two compete for the CPU): bench/solve.py
 (if present), work_precision.py, throughput.py, gradients.py, compile_time.py, m0_env_bound.py,
-split_scheme.py, rosenbrock_paths.py, regression.py, sweep_cluster.py, env_peers.py, batch_m0.py; each writes
+split_scheme.py, rosenbrock_paths.py, regression.py, sweep_cluster.py, env_peers.py, batch_m0.py,
+m0_steps.py (untimed); each writes
 bench/results/<name>.json and .md. Then SUMMARY.md: the machine, the key numbers (medians,
 ratios) and each target of the issue marked met or not met. The default is a reduced form
 sized for the shared 2-core machine (M0 work precision on 1e-4..1e-8 with five methods, M0
@@ -46,6 +47,7 @@ BENCHES = {
     "regression": ["--rounds", "6"],
     "sweep_cluster": [],
     "batch_m0": ["--rounds", "3"],
+    "m0_steps": [],
 }
 FULL = {name: [] for name in BENCHES}
 QUICK = {
@@ -62,6 +64,7 @@ QUICK = {
     "regression": ["--rounds", "1", "--repeats", "2", "--min-seconds", "0.2"],
     "sweep_cluster": ["--quick"],
     "batch_m0": ["--batch", "16", "--loop", "4", "--rounds", "1"],
+    "m0_steps": ["--sets", "4"],
 }
 
 
