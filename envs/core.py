@@ -16,6 +16,8 @@ auto-reset `envs.base.Environment`.
 
 from __future__ import annotations
 
+import math
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -32,7 +34,8 @@ from epcjax.solvers import check_queue, rk4_interval, split_interval
 
 from .actions import ActionCoding, Context, Decoded, actions_of, as_coding
 from .base import Environment
-from .observations import IdealSensor, Sensor, UniformNoise, meas_dict, meas_vector, obs_names, observe
+from .observations import (IdealSensor, Sensor, UniformNoise, lowpass_error, meas_dict, meas_vector, measured_error,
+                           obs_names, observe)
 from .params import MODELS, TS, EnvParams, EnvState, fast_config
 from .randomisation import DomainRandomisation, NominalPlant, PlantSampler, episode_length, episode_reference
 from .randomisation import initial_stroke
@@ -63,6 +66,8 @@ class ClutchCore(Environment):
         n_preview: reference samples in the observation (current one included) [-].
         preview_stride: spacing of the preview samples in control intervals [-].
         currents: append the four valve currents to the observation (M0; zeros otherwise).
+        error_lowpass: time constant [s] of a low-pass of the measured tracking error appended to
+            the observation (`envs.observations.lowpass_error`); 0 (the default): none.
         integrator: ``"auto"`` (the default: ``"rk4"`` on M2, ``"split"`` on M0, ``"adaptive"``
             on M1), ``"adaptive"`` (`plant_step` with ``params.config``), ``"split"`` (M0 only:
             `epcjax.solvers.split_interval`, the valve blocks integrated apart from the
@@ -96,6 +101,7 @@ class ClutchCore(Environment):
     n_preview: int = eqx.field(static=True, default=5)
     preview_stride: int = eqx.field(static=True, default=4)
     currents: bool = eqx.field(static=True, default=False)
+    error_lowpass: float = eqx.field(static=True, default=0.0)
     integrator: str = eqx.field(static=True, default="auto")
     rk4_substeps: int = eqx.field(static=True, default=5)
     queue: float | None = eqx.field(static=True, default=None)
@@ -119,6 +125,9 @@ class ClutchCore(Environment):
             raise ValueError(f"integrator='split' splits M0's valve blocks off and is for M0 only, got model {self.model!r}")
         if self.n_sub < 1:
             raise ValueError(f"n_sub must be >= 1, got {self.n_sub}")
+        tau = self.error_lowpass
+        if isinstance(tau, bool) or not isinstance(tau, (int, float)) or not (math.isfinite(tau) and tau >= 0):
+            raise ValueError(f"error_lowpass must be a time constant in [0, inf) s (0: none), got {tau!r}")
         check_queue(self.queue, per="env")
         if self.queue is not None and self.integrator_kind != "split":
             raise ValueError(f"queue is for the split integrator (M0), not {self.integrator_kind!r} ({self.model.upper()})")
@@ -158,10 +167,12 @@ class ClutchCore(Environment):
 
     @property
     def obs_dim(self) -> int:
-        return 5 + self.n_preview + 1 + self.action.applied_dim + (4 if self.currents else 0)
+        return (5 + self.n_preview + 1 + self.action.applied_dim + (4 if self.currents else 0)
+                + (1 if self.error_lowpass > 0 else 0))  # fmt: skip
 
     def obs_names(self) -> tuple[str, ...]:
-        return obs_names(self.n_preview, self.preview_stride, self.action.applied_names, self.currents)
+        return obs_names(self.n_preview, self.preview_stride, self.action.applied_names, self.currents,
+                         self.error_lowpass)  # fmt: skip
 
     def default_params(self, **kw) -> EnvParams:
         """`EnvParams` with MODEL.md's plant for this model and `fast_config`; ``kw`` override."""
@@ -196,13 +207,15 @@ class ClutchCore(Environment):
             prev_action=jnp.zeros(self.action.applied_dim), on=z4, t_off=z4, ret=_f(0.0),
             n_act=jnp.asarray(0, jnp.int32), air=_f(0.0), n_ic1=jnp.asarray(0, jnp.int32),
             failed=jnp.asarray(False), obs=jnp.zeros(self.obs_dim, jnp.float32), meas=meas_vector(meas),
-            horizon=episode_length(k_len, params), flow_debt=_f(0.0),
+            horizon=episode_length(k_len, params), flow_debt=_f(0.0), e_lowpass=_f(0.0),
         )  # fmt: skip
+        if self.error_lowpass > 0:  # the filter starts settled on the first measured error
+            state = eqx.tree_at(lambda s: s.e_lowpass, state, measured_error(state, meas))
         obs = self._observe(state, meas)
         return obs, eqx.tree_at(lambda s: s.obs, state, obs)
 
     def _observe(self, state: EnvState, meas: dict) -> Float[Array, " o"]:
-        return observe(state, meas, self.n_preview, self.preview_stride, self.currents)
+        return observe(state, meas, self.n_preview, self.preview_stride, self.currents, self.error_lowpass)
 
     # --- actions and the plant interval ---------------------------------------------------
 
@@ -277,8 +290,11 @@ class ClutchCore(Environment):
             k=k1, y=y1, plant=state.plant, ref=state.ref, x_prev=meas_now["x"], prev_action=applied,
             on=cmd.on, t_off=cmd.t_off, ret=state.ret + r, n_act=state.n_act + n_act,
             air=state.air + air, n_ic1=state.n_ic1 + ic1.astype(jnp.int32), failed=failure, obs=state.obs,
-            meas=meas_vector(meas), horizon=state.horizon, flow_debt=debt,
+            meas=meas_vector(meas), horizon=state.horizon, flow_debt=debt, e_lowpass=state.e_lowpass,
         )  # fmt: skip
+        if self.error_lowpass > 0:
+            nxt = eqx.tree_at(lambda s: s.e_lowpass, nxt,
+                              lowpass_error(state.e_lowpass, measured_error(nxt, meas), self.error_lowpass))  # fmt: skip
         obs = self._observe(nxt, meas)
         nxt = eqx.tree_at(lambda s: s.obs, nxt, obs)
         terminated = jnp.asarray(False)

@@ -3,7 +3,7 @@
 ``gymnasium.make("epcjax/ClutchM1-v0", action="discrete", reference="engagement",
 max_episode_steps=3600)``. Keyword arguments (all documented in `build`):
 
-* model, action, pwm, currents, n_preview, preview_stride, integrator: the static
+* model, action, pwm, currents, error_lowpass, n_preview, preview_stride, integrator: the static
   `ClutchCore` fields;
 * reference (``"random"``, ``"step"``, ``"engagement"`` or a `Reference`), episode_steps,
   noise, randomize, length_jitter, x0_jitter, the reward weights w_track, w_pos, w_act, w_air,
@@ -30,8 +30,8 @@ from .core import OBS_BOUND, REF_MODES, TS, ClutchCore, EnvParams
 
 DEFAULT_EPISODE_STEPS = 300  # 1.5 s of 5 ms intervals (the registered max_episode_steps)
 TEST_STEPS = {"step": 1800, "engagement": 3600}  # the Section 5.6 tests: 9 s and 18 s
-CORE_KEYS = ("model", "action", "pwm", "currents", "n_preview", "preview_stride", "integrator", "rk4_substeps",
-             "queue", "n_sub")
+CORE_KEYS = ("model", "action", "pwm", "currents", "error_lowpass", "n_preview", "preview_stride", "integrator",
+             "rk4_substeps", "queue", "n_sub")
 PARAM_KEYS = ("noise", "randomize", "length_jitter", "x0_jitter", "w_track", "w_pos", "w_act", "w_air", "w_ic1", "w_band",
               "pulse_fraction", "config", "smoothing", "plant")  # fmt: skip
 
@@ -47,7 +47,7 @@ def build(model: str = "m1", action: str | ActionCoding | None = None, reference
         reference: ``"random"`` (the training family), ``"step"``/``"engagement"`` (Section 5.6)
             or a `epcjax.control.sequences.Reference` with 12 segments.
         episode_steps: episode length in 5 ms intervals (default 300; 1800/3600 for the tests).
-        kw: `ClutchCore` fields (pwm, currents, n_preview, preview_stride, integrator,
+        kw: `ClutchCore` fields (pwm, currents, error_lowpass, n_preview, preview_stride, integrator,
             rk4_substeps, queue, n_sub) and `EnvParams` fields (noise, randomize, length_jitter, x0_jitter,
             w_track, w_pos, w_act, w_air, w_ic1, w_band, pulse_fraction, config, smoothing, plant).
     """

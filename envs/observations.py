@@ -81,23 +81,42 @@ def meas_dict(vec) -> dict:
     return dict(x=vec[0], p=vec[1], p_sup=vec[2], U=vec[3])
 
 
-def obs_names(n_preview: int, preview_stride: int, applied_names: tuple[str, ...], currents: bool) -> tuple[str, ...]:
+def obs_names(n_preview: int, preview_stride: int, applied_names: tuple[str, ...], currents: bool,
+              error_lowpass: float = 0.0) -> tuple[str, ...]:  # fmt: skip
     """The entries of `observe`'s vector, in order."""
     names = list(_BASE_NAMES)
     names += [f"ref_{j * preview_stride}" for j in range(n_preview)] + ["error"]
     names += [f"prev_{v}" for v in applied_names]
     if currents:
         names += ["i_sl", "i_bl", "i_se", "i_be"]
+    if error_lowpass > 0:
+        names += ["error_lowpass"]
     return tuple(names)
 
 
-def observe(state, meas: dict, n_preview: int, preview_stride: int, currents: bool) -> Float[Array, " o"]:
+def measured_error(state, meas: dict):
+    """(x_ref(t_k) - x_meas)/X100 [-]: the tracking error the controller sees at t_k."""
+    return (state.ref.value(state.k.astype(float) * TS) - meas["x"]) / X100
+
+
+def lowpass_error(e_lowpass, e, tau: float):
+    """One 5 ms update of the first-order low-pass (time constant ``tau`` [s]) of the measured
+    tracking error ``e``, discretised exactly for a held input: a e_lowpass + (1 - a) e with
+    a = exp(-Ts/tau). A memoryless policy cannot integrate; this gives it the error's recent
+    mean (a leaky integral scaled by 1/tau), built only from the measured stroke and the reference."""
+    a = jnp.exp(-TS / tau)
+    return a * e_lowpass + (1.0 - a) * e
+
+
+def observe(state, meas: dict, n_preview: int, preview_stride: int, currents: bool,
+            error_lowpass: float = 0.0) -> Float[Array, " o"]:  # fmt: skip
     """The observation (float32, every entry clipped to [-OBS_BOUND, OBS_BOUND], NaN -> 0):
 
     x/X100, 10 (x - x_prev)/X100 (velocity proxy), (p_ch - P_REF)/5 bar, (p_sup - 9.5 bar)/2.5 bar,
     (U_sup - 24 V)/8 V; the reference r_j/X100 at t_k + j stride Ts, j < n_preview; the error
     r_0/X100 - x/X100; ``state.prev_action``; with ``currents`` i/I_SCALE (zeros without a current
-    measurement). ``state``: the `EnvState` at t_k (k, ref, x_prev, prev_action).
+    measurement); with ``error_lowpass > 0`` ``state.e_lowpass`` (`lowpass_error`).
+    ``state``: the `EnvState` at t_k (k, ref, x_prev, prev_action, e_lowpass).
     """
     t = state.k.astype(float) * TS
     tp = t + TS * preview_stride * jnp.arange(n_preview)
@@ -110,5 +129,7 @@ def observe(state, meas: dict, n_preview: int, preview_stride: int, currents: bo
     ]  # fmt: skip
     if currents:
         parts.append(meas.get("i", jnp.zeros(4)) / I_SCALE)
+    if error_lowpass > 0:
+        parts.append(jnp.reshape(state.e_lowpass, (1,)))
     obs = jnp.clip(jnp.nan_to_num(jnp.concatenate(parts), nan=0.0), -OBS_BOUND, OBS_BOUND)
     return obs.astype(jnp.float32)

@@ -179,6 +179,8 @@ class EnvState(eqx.Module):
         horizon: this episode's length in intervals (max_steps minus the length jitter).
         flow_debt: the sigma-delta modulator's demanded but not yet commanded mass [kg]
             (``"flow"`` action with ``pulse_fraction > 0``; else 0).
+        e_lowpass: the measured tracking error (x_ref - x_meas)/X100, low-passed with the core's
+            ``error_lowpass`` time constant (`envs.observations.lowpass_error`; 0 without one).
     """
 
     k: Int[Array, ""]
@@ -198,3 +200,4 @@ class EnvState(eqx.Module):
     meas: Float[Array, "4"]
     horizon: Int[Array, ""]
     flow_debt: Float[Array, ""]
+    e_lowpass: Float[Array, ""]

@@ -33,7 +33,7 @@ from .evaluate import ObsPolicy, evaluate_tests, summarize
 HELD_OUT_SEED = 90_000
 
 
-OBS_KEYS = ("n_preview", "preview_stride", "currents")  # the env keywords that shape the observation
+OBS_KEYS = ("n_preview", "preview_stride", "currents", "error_lowpass")  # the env keywords that shape the observation
 
 
 def obs_kwargs(meta: dict) -> dict:
@@ -311,7 +311,8 @@ def spec_met(member: dict) -> dict[str, bool]:
 
 def paired_markdown(pair: dict, baseline: str = "SMC3") -> str:
     """The `paired` results as one table per setting (a value that is None, as strict JSON writes
-    NaN, shows as nan)."""
+    NaN, shows as nan; the chi difference as "-" on no plant with both chis defined, without a
+    standard error on one)."""
     lines = []
     for sname, rows in pair.items():
         lines += [f"### Paired against {baseline}: M0, {sname}", "",
@@ -326,10 +327,17 @@ def paired_markdown(pair: dict, baseline: str = "SMC3") -> str:
                                                                               if k != "all" and not v) + ")"  # fmt: skip
             v = {k: _num(r[k]) for k in ("chi_mean_nan0", "chi_diff_mean", "chi_diff_se", "actuations_ratio", "air_ratio")}
             lines.append(f"| {name} | {r['all_spec_plants']} of {r['members']} | {v['chi_mean_nan0']:.3f} | "
-                         f"{v['chi_diff_mean']:+.3f} ± {v['chi_diff_se']:.3f} ({r['n']}) | {v['actuations_ratio']:.2f} | "
+                         f"{_chi_diff(v['chi_diff_mean'], v['chi_diff_se'], r['n'])} | {v['actuations_ratio']:.2f} | "
                          f"{v['air_ratio']:.2f} | {failed} | {tgt} |")  # fmt: skip
         lines.append("")
     return "\n".join(lines)
+
+
+def _chi_diff(mean: float, se: float, n: int) -> str:
+    """The paired chi difference's cell: mean ± standard error (n plants)."""
+    if n == 0:
+        return "- (0)"
+    return f"{mean:+.3f} ({n}, no standard error)" if n == 1 else f"{mean:+.3f} ± {se:.3f} ({n})"
 
 
 def plots_56(logs: dict, out: Path, names: tuple[str, ...]) -> list[Path]:

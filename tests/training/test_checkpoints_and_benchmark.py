@@ -136,3 +136,23 @@ def test_paired_differences_and_the_target_check_against_hand_computed_values():
     assert b["entries_failed"]["T1"] == 2 and b["entries_failed"]["s1"] == 1 and b["all_spec_plants"] == 2
     assert not b["target"]["all"] and not b["target"]["chi_gain"] and not b["target"]["all_spec"]
     assert math.isnan(out["plants"]["SMC3"]["chi_diff_se"]) is False and out["plants"]["SMC3"]["chi_diff_mean"] == 0.0
+
+
+def test_paired_table_shows_no_standard_error_where_none_exists():
+    """A chi difference over no plant shows as "-", over one plant without a standard error (not
+    as nan), over several as mean ± standard error."""
+    from training.benchmark import paired, paired_markdown
+
+    base = [_member(1.0, 1000, 0.010), _member(1.1, 1000, 0.010), _member(0.9, 1000, 0.010)]
+    res = {"settings": {"plants": {"members": 3}},
+           "policies": {"SMC3": {"plants": {"members": base}},
+                        "none": {"plants": {"members": [_member(None, 900, 0.01)] * 3}},
+                        "one": {"plants": {"members": [_member(0.5, 900, 0.01)] + [_member(None, 900, 0.01)] * 2}},
+                        "all": {"plants": {"members": [_member(1.2, 900, 0.01), _member(1.2, 900, 0.01),
+                                                       _member(1.0, 900, 0.01)]}}}}  # fmt: skip
+    rows = {line.split(" | ")[0].lstrip("| "): line.split(" | ")[3] for line in paired_markdown(paired(res)).splitlines()
+            if line.startswith("| ") and " of 3 " in line}  # fmt: skip
+    assert rows["none"] == "- (0)"
+    assert rows["one"] == "-0.500 (1, no standard error)"
+    assert rows["all"] == f"+0.133 ± {np.std([0.2, 0.1, 0.1], ddof=1) / np.sqrt(3):.3f} (3)"
+    assert "nan" not in "".join(rows.values())
