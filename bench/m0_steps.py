@@ -8,10 +8,11 @@ work. Three measurements on the `clutching` scenario (bench/batch_m0.py's worklo
 1. **Steps by phase.** The nominal run at ``--tol`` through `diffrax.diffeqsolve` with epcjax's
    Rodas5P under the fused loop's own controller (`QuantisedPIDController`: the same decisions,
    so nearly the same steps; both counts are reported), saving every accepted step. Each step is
-   put in the first phase that applies to some valve (moving faster than 1 mm/s or with a
-   changing current) over the step: ``stop`` (within 2 um of its open stop), ``seat`` (within 2
-   um of its seat), ``transit``, ``current near 0`` (the release of the power stage), ``current``;
-   else ``piston stuck`` (|v_pst| < 1 mm/s) or ``chamber/piston``.
+   classed by its two end states, in the first phase that applies to some valve active over it
+   (moving faster than 1 mm/s, or its current changing by 1 mA or more): ``stop`` (moving, within
+   2 um of its open stop or beyond), ``seat`` (moving, within 2 um of its seat or below),
+   ``transit`` (moving), ``current near 0`` (below 20 mA: the release of the power stage),
+   ``current``; with no valve active ``piston stuck`` (|v_pst| < 1 mm/s) or ``chamber/piston``.
 2. **The contact law.** The seat and stop contacts (Table 2.4: stiffness c_v, contact damping
    k_cv, MODEL.md's choice 400 N s/m) with other constants: the steps, and the difference of the
    trajectory from today's model (scaled RMS as bench/peers.py's error; today's own solver error
@@ -71,8 +72,9 @@ def accepted_steps(model, setup, tol: float):
         sol.stats["num_rejected_steps"])
 
 
-def phase_of(y0, y1, x_lim2) -> str:
-    """The phase of a step from state y0 to y1 (module docstring)."""
+def phase_of(y0, y1, x_lim2, i_v_pst: int) -> str:
+    """The phase of a step from state y0 to y1 (module docstring); ``x_lim2`` [m] per valve,
+    ``i_v_pst`` the index of v_pst in the state."""
     found = set()
     for j in range(4):
         i0, v0, x0 = y0[3 * j: 3 * j + 3]
@@ -91,7 +93,7 @@ def phase_of(y0, y1, x_lim2) -> str:
         else:
             found.add("current")
     if not found:
-        found.add("piston stuck" if max(abs(y0[14]), abs(y1[14])) < 1e-3 else "chamber/piston")
+        found.add("piston stuck" if max(abs(y0[i_v_pst]), abs(y1[i_v_pst])) < 1e-3 else "chamber/piston")
     return next(p for p in PHASES if p in found)
 
 
@@ -100,6 +102,10 @@ def per_state(ys, refs) -> tuple[np.ndarray, np.ndarray]:
     d = (np.asarray(ys) - np.asarray(refs)) / peers.SCALE["m0"]
     e = np.sqrt(np.mean(d**2, axis=1))
     return e.max(axis=0), np.median(e, axis=0)
+
+
+def _e(v) -> str:
+    return "failed" if v is None else f"{v:.1e}"
 
 
 def _us(seconds) -> str:
@@ -123,7 +129,7 @@ def main(argv=None) -> dict:
     fused = epcjax.solve(model, setup.inputs, setup.y0, setup.t1, n_save=peers.N_SAVE,
                          config=epcjax.SolverConfig(rtol=args.tol, atol=args.tol))  # fmt: skip
     dt = np.diff(t)
-    labels = [phase_of(y[k], y[k + 1], x_lim2) for k in range(len(dt))]
+    labels = [phase_of(y[k], y[k + 1], x_lim2, names.index("v_pst")) for k in range(len(dt))]
     phases = {p: {"steps": int(sum(lab == p for lab in labels)),
                   "median_dt_s": float(np.median([d for d, lab in zip(dt, labels) if lab == p]))
                   if p in labels else None,
@@ -144,17 +150,26 @@ def main(argv=None) -> dict:
     def scaled_rms(a, b):
         return np.sqrt(np.mean(((np.asarray(a) - np.asarray(b)) / peers.SCALE["m0"]) ** 2, axis=0))
 
-    y_today = np.asarray(run(*CONTACTS[0][:2])[0])
+    y_today, _, _, code_today = run(*CONTACTS[0])
+    if int(code_today) != 0:
+        raise SystemExit(f"m0_steps.py: error: today's model failed on clutching at {args.tol:g} (result {int(code_today)})")
+    y_today = np.asarray(y_today)
     floor = scaled_rms(y_today, ref)
     valves = [k for k, n in enumerate(names) if n.split("_")[-1] in ("sl", "bl", "se", "be")]
     contacts = []
     for k_cv, c_v in CONTACTS:
         yk, s, r, code = run(k_cv, c_v)
         d = scaled_rms(yk, y_today)
+        ok = int(code) == 0  # a failed run's trajectory is not compared: its differences are None
+
+        def diff(v):
+            return float(v) if ok else None
+
         contacts.append({"k_cv": k_cv, "c_v": c_v, "zeta": k_cv / (2.0 * np.sqrt(c_v * float(P.small.m))),
+                         "zeta_big": k_cv / (2.0 * np.sqrt(c_v * float(P.big.m))),
                          "steps": int(s), "rejected": int(r), "result": int(code),
-                         "diff_p_ch": float(d[names.index("p_ch")]), "diff_x_pst": float(d[names.index("x_pst")]),
-                         "diff_v_pst": float(d[names.index("v_pst")]), "diff_valves": float(d[valves].max())})  # fmt: skip
+                         "diff_p_ch": diff(d[names.index("p_ch")]), "diff_x_pst": diff(d[names.index("x_pst")]),
+                         "diff_v_pst": diff(d[names.index("v_pst")]), "diff_valves": diff(d[valves].max())})  # fmt: skip
         print(f"contact k_cv {k_cv:g} c_v {c_v:g}: {int(s)} steps", flush=True)
 
     # 3. tolerance at matched accuracy
@@ -191,14 +206,15 @@ def main(argv=None) -> dict:
         *[f"| {p} | {v['steps']} | {100 * v['steps'] / len(dt):.0f} % | "
           f"{_us(v['median_dt_s'])} | {v['time_s']:.3f} s |"
           for p, v in phases.items()], "",
-        "**The contact law** (Table 2.4's seat and stop; today's: k_cv 400 N s/m, c_v 1e7 N/m, damping ratio "
-        f"0.5): steps and the difference from today's model (scaled RMS over the grid; today's own solver error "
+        f"**The contact law** (Table 2.4's seat and stop; today's: k_cv 400 N s/m, c_v 1e7 N/m, damping ratio "
+        f"{contacts[0]['zeta']:.2f} on the small valves, {contacts[0]['zeta_big']:.2f} on the big ones): steps and the "
+        f"difference from today's model (scaled RMS over the grid; today's own solver error "
         f"at {args.tol:g}: p_ch {floor[names.index('p_ch')]:.1e}, x_pst {floor[names.index('x_pst')]:.1e}).", "",
         "| k_cv [N s/m] | c_v [N/m] | damping ratio (small valve) | steps (rejected) | p_ch | x_pst | v_pst "
         "| valves (max) |",
         "|---|---|---|---|---|---|---|---|",
         *[f"| {c['k_cv']:g} | {c['c_v']:g} | {c['zeta']:.2g} | {c['steps']} ({c['rejected']}) | "
-          f"{c['diff_p_ch']:.1e} | {c['diff_x_pst']:.1e} | {c['diff_v_pst']:.1e} | {c['diff_valves']:.1e} |"
+          + " | ".join(_e(c[k]) for k in ("diff_p_ch", "diff_x_pst", "diff_v_pst", "diff_valves")) + " |"
           for c in contacts], "",
         f"**Tolerance at matched accuracy** ({args.sets} parameter sets of bench/batch_m0.py, each state's error "
         "against CVODES 1e-9, max and median over the sets, compared state by state with CVODES at 1e-6):", "",
@@ -207,7 +223,7 @@ def main(argv=None) -> dict:
         *[f"| {s['tol']:g} | {s['steps_max']} | {', '.join(s['states_less_accurate_than_cvodes']) or 'none'} |"
           for s in scan], "",
         "Loosest tolerance as accurate as CVODES 1e-6 in every state: "
-        + ("none of those scanned." if loosest is None else f"{loosest['tol']:g}, the batch's own: no looser one."
+        + ("none of those scanned." if loosest is None else f"{loosest['tol']:g}, the batch's own: none of the looser ones scanned."
            if loosest is scan[0] else f"{loosest['tol']:g} (the slowest lane's steps {loosest['steps_max']}, "
            f"{scan[0]['steps_max'] / loosest['steps_max']:.2f}x fewer than at {scan[0]['tol']:g})."),
     ]  # fmt: skip

@@ -95,17 +95,20 @@ def obs_names(n_preview: int, preview_stride: int, applied_names: tuple[str, ...
 
 
 def measured_error(state, meas: dict):
-    """(x_ref(t_k) - x_meas)/X100 [-]: the tracking error the controller sees at t_k."""
+    """(x_ref(t_k) - x_meas)/X100 [-] with k = ``state.k``: the tracking error the controller
+    sees at t_k (the observation's ``error`` entry, in float64)."""
     return (state.ref.value(state.k.astype(float) * TS) - meas["x"]) / X100
 
 
 def lowpass_error(e_lowpass, e, tau: float):
-    """One 5 ms update of the first-order low-pass (time constant ``tau`` [s]) of the measured
-    tracking error ``e``, discretised exactly for a held input: a e_lowpass + (1 - a) e with
-    a = exp(-Ts/tau). A memoryless policy cannot integrate; this gives it the error's recent
-    mean (a leaky integral scaled by 1/tau), built only from the measured stroke and the reference."""
+    """One 5 ms update of the first-order low-pass tau dl/dt = e - l (time constant ``tau`` > 0
+    [s]) of the measured tracking error: ``a e_lowpass + (1 - a) e`` with a = exp(-Ts/tau), the
+    exact solution over the interval for ``e`` (the new sample, at t_{k+1}) held over it. A
+    memoryless policy cannot integrate; this gives it the error's recent mean (a leaky integral
+    scaled by 1/tau), built only from the measured stroke and the reference. A non-finite ``e``
+    counts as 0, so that one bad sample does not stay in the filter."""
     a = jnp.exp(-TS / tau)
-    return a * e_lowpass + (1.0 - a) * e
+    return a * e_lowpass + (1.0 - a) * jnp.nan_to_num(e, nan=0.0, posinf=0.0, neginf=0.0)
 
 
 def observe(state, meas: dict, n_preview: int, preview_stride: int, currents: bool,

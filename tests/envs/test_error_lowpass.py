@@ -14,9 +14,21 @@ from envs.params import TS
 TAU = 0.05  # s: ten intervals, so that the filter moves visibly within a short episode
 
 
+def _ramp():
+    """5 mm at rest, then a ramp to 25 mm over 0.15 s: the reference moves every interval, so a
+    filter that read it at another instant than the measurement shows."""
+    from epcjax.control.sequences import N_SEGMENTS, Reference
+
+    t = [0.0, 0.02, 0.17] + [1.0 + i for i in range(N_SEGMENTS - 3)]
+    x = [5e-3, 5e-3] + [25e-3] * (N_SEGMENTS - 2)
+    slope = [0.0, 20e-3 / 0.15] + [0.0] * (N_SEGMENTS - 2)
+    return Reference(np.asarray(t), np.asarray(x), np.asarray(slope), horizon=0.2)
+
+
 @pytest.fixture(scope="module")
 def m2_lowpass():
-    core, params = build("m2", error_lowpass=TAU, episode_steps=40, length_jitter=0, x0_jitter=3e-3)
+    # sensor noise (Table 2.7: x +-0.8 mm) makes the first measured error, where the filter starts, nonzero
+    core, params = build("m2", error_lowpass=TAU, reference=_ramp(), episode_steps=40, noise=1.0)
     return core, params
 
 
@@ -37,16 +49,18 @@ def test_filter_is_the_exact_first_order_lowpass_of_the_observed_error(m2_lowpas
     obs, state = core.reset(jax.random.PRNGKey(3), params)
     step = jax.jit(core.transition)
     rng = np.random.default_rng(0)
-    errors, lowpass = [float(obs[ie])], [float(obs[il])]
+    errors, lowpass, refs = [float(obs[ie])], [float(obs[il])], []
     for k in range(30):
-        obs, state, *_ = step(jax.random.PRNGKey(100 + k), state, rng.uniform(-1, 1, size=1), params)
+        obs, state, _, _, _, info = step(jax.random.PRNGKey(100 + k), state, rng.uniform(-1, 1, size=1), params)
         errors.append(float(obs[ie]))
         lowpass.append(float(obs[il]))
+        refs.append(float(info["x_ref"]))
+    assert np.ptp(np.diff(refs[3:30])) < 1e-9 < np.min(np.diff(refs[3:30]))  # a ramp over these steps
     a = math.exp(-TS / TAU)
     expect = [errors[0]]
     for e in errors[1:]:
         expect.append(a * expect[-1] + (1 - a) * e)
-    assert abs(errors[0]) > 1e-3  # the initial stroke is off the reference: the filter's start shows
+    assert abs(errors[0]) > 1e-3  # the first measurement is off the reference: the filter's start shows
     assert np.ptp(errors) > 0.05  # the error moves, so a wrong gain or lag shows
     np.testing.assert_allclose(lowpass, expect, atol=2e-6)  # float32 observations
 
