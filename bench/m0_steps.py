@@ -97,10 +97,15 @@ def phase_of(y0, y1, x_lim2, i_v_pst: int) -> str:
     return next(p for p in PHASES if p in found)
 
 
+def scaled_rms(y, y_ref):
+    """Each state's RMS over the output grid (axis -2) of the difference in units of its scale
+    (bench/peers.py's error before its maximum over the states)."""
+    return np.sqrt(np.mean(((np.asarray(y) - np.asarray(y_ref)) / peers.SCALE["m0"]) ** 2, axis=-2))
+
+
 def per_state(ys, refs) -> tuple[np.ndarray, np.ndarray]:
-    """Each state's error (RMS over the grid / scale) over the sets: (max, median) [16]."""
-    d = (np.asarray(ys) - np.asarray(refs)) / peers.SCALE["m0"]
-    e = np.sqrt(np.mean(d**2, axis=1))
+    """Each state's error (`scaled_rms`) over the sets: (max, median) [16]."""
+    e = scaled_rms(ys, refs)
     return e.max(axis=0), np.median(e, axis=0)
 
 
@@ -126,17 +131,15 @@ def main(argv=None) -> dict:
 
     # 1. steps by phase
     t, y, n_steps, n_rej = accepted_steps(model, setup, args.tol)
-    fused = epcjax.solve(model, setup.inputs, setup.y0, setup.t1, n_save=peers.N_SAVE,
-                         config=epcjax.SolverConfig(rtol=args.tol, atol=args.tol))  # fmt: skip
     dt = np.diff(t)
     labels = [phase_of(y[k], y[k + 1], x_lim2, names.index("v_pst")) for k in range(len(dt))]
     phases = {p: {"steps": int(sum(lab == p for lab in labels)),
                   "median_dt_s": float(np.median([d for d, lab in zip(dt, labels) if lab == p]))
                   if p in labels else None,
                   "time_s": float(sum(d for d, lab in zip(dt, labels) if lab == p))} for p in PHASES}  # fmt: skip
-    print(f"steps {n_steps} ({n_rej} rejected), fused loop {int(fused.num_steps)}", flush=True)
+    print(f"steps {n_steps} ({n_rej} rejected)", flush=True)
 
-    # 2. the contact law
+    # 2. the contact law (today's first: its run is also the fused loop's step count of part 1)
     ref = peers.CasadiPeer("m0", rtol=1e-10, atol=1e-10).solve().y
     cfg = epcjax.SolverConfig(rtol=args.tol, atol=args.tol)
 
@@ -147,18 +150,14 @@ def main(argv=None) -> dict:
                           n_save=peers.N_SAVE, config=cfg, throw=False)  # fmt: skip
         return tr.y, tr.num_steps, tr.num_rejected, tr.result_code
 
-    def scaled_rms(a, b):
-        return np.sqrt(np.mean(((np.asarray(a) - np.asarray(b)) / peers.SCALE["m0"]) ** 2, axis=0))
-
-    y_today, _, _, code_today = run(*CONTACTS[0])
+    runs = [run(k_cv, c_v) for k_cv, c_v in CONTACTS]
+    y_today, fused_steps, _, code_today = runs[0]
     if int(code_today) != 0:
         raise SystemExit(f"m0_steps.py: error: today's model failed on clutching at {args.tol:g} (result {int(code_today)})")
-    y_today = np.asarray(y_today)
     floor = scaled_rms(y_today, ref)
     valves = [k for k, n in enumerate(names) if n.split("_")[-1] in ("sl", "bl", "se", "be")]
     contacts = []
-    for k_cv, c_v in CONTACTS:
-        yk, s, r, code = run(k_cv, c_v)
+    for (k_cv, c_v), (yk, s, r, code) in zip(CONTACTS, runs):
         d = scaled_rms(yk, y_today)
         ok = int(code) == 0  # a failed run's trajectory is not compared: its differences are None
 
@@ -192,7 +191,7 @@ def main(argv=None) -> dict:
     loosest = max(matched, key=lambda s: s["tol"]) if matched else None
 
     payload = {"machine": mach, "scenario": "clutching", "tol": args.tol, "sets": args.sets,
-               "steps": n_steps, "rejected": n_rej, "steps_fused_loop": int(fused.num_steps),
+               "steps": n_steps, "rejected": n_rej, "steps_fused_loop": int(fused_steps),
                "accepted": len(dt), "phases": phases, "solver_error_floor": dict(zip(names, floor.tolist())),
                "contacts": contacts, "cvodes_1e-6": {"max": dict(zip(names, cv_max.tolist())),
                                                      "median": dict(zip(names, cv_med.tolist()))},
@@ -201,7 +200,7 @@ def main(argv=None) -> dict:
         f"Where M0's solver steps go (`clutching`, Rodas5P at {args.tol:g}; {mach['cpu']}, {mach['date']}). "
         "`python bench/m0_steps.py`. Nothing here is timed.", "",
         f"**Steps by phase** (the nominal run: {n_steps} steps, {n_rej} of them rejected; the fused loop takes "
-        f"{int(fused.num_steps)}). Accepted steps by the phase of the valves over the step:", "",
+        f"{int(fused_steps)}). Accepted steps by the phase of the valves over the step:", "",
         "| phase | accepted steps | share | median step | time covered |", "|---|---|---|---|---|",
         *[f"| {p} | {v['steps']} | {100 * v['steps'] / len(dt):.0f} % | "
           f"{_us(v['median_dt_s'])} | {v['time_s']:.3f} s |"

@@ -207,10 +207,10 @@ class ClutchCore(Environment):
             prev_action=jnp.zeros(self.action.applied_dim), on=z4, t_off=z4, ret=_f(0.0),
             n_act=jnp.asarray(0, jnp.int32), air=_f(0.0), n_ic1=jnp.asarray(0, jnp.int32),
             failed=jnp.asarray(False), obs=jnp.zeros(self.obs_dim, jnp.float32), meas=meas_vector(meas),
-            horizon=episode_length(k_len, params), flow_debt=_f(0.0), e_lowpass=_f(0.0),
+            horizon=episode_length(k_len, params), flow_debt=_f(0.0),
+            # the filter starts settled on the first measured error
+            e_lowpass=measured_error(ref, 0, meas) if self.error_lowpass > 0 else _f(0.0),
         )  # fmt: skip
-        if self.error_lowpass > 0:  # the filter starts settled on the first measured error
-            state = eqx.tree_at(lambda s: s.e_lowpass, state, measured_error(state, meas))
         obs = self._observe(state, meas)
         return obs, eqx.tree_at(lambda s: s.obs, state, obs)
 
@@ -286,15 +286,15 @@ class ClutchCore(Environment):
         # next observation
         k1 = state.k + 1
         meas = self.sensor(plant, y1, key, params)
+        e_lowpass = state.e_lowpass
+        if self.error_lowpass > 0:
+            e_lowpass = lowpass_error(e_lowpass, measured_error(state.ref, k1, meas), self.error_lowpass)
         nxt = EnvState(
             k=k1, y=y1, plant=state.plant, ref=state.ref, x_prev=meas_now["x"], prev_action=applied,
             on=cmd.on, t_off=cmd.t_off, ret=state.ret + r, n_act=state.n_act + n_act,
             air=state.air + air, n_ic1=state.n_ic1 + ic1.astype(jnp.int32), failed=failure, obs=state.obs,
-            meas=meas_vector(meas), horizon=state.horizon, flow_debt=debt, e_lowpass=state.e_lowpass,
+            meas=meas_vector(meas), horizon=state.horizon, flow_debt=debt, e_lowpass=e_lowpass,
         )  # fmt: skip
-        if self.error_lowpass > 0:
-            nxt = eqx.tree_at(lambda s: s.e_lowpass, nxt,
-                              lowpass_error(state.e_lowpass, measured_error(nxt, meas), self.error_lowpass))  # fmt: skip
         obs = self._observe(nxt, meas)
         nxt = eqx.tree_at(lambda s: s.obs, nxt, obs)
         terminated = jnp.asarray(False)

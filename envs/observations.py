@@ -94,10 +94,11 @@ def obs_names(n_preview: int, preview_stride: int, applied_names: tuple[str, ...
     return tuple(names)
 
 
-def measured_error(state, meas: dict):
-    """(x_ref(t_k) - x_meas)/X100 [-] with k = ``state.k``: the tracking error the controller
-    sees at t_k (the observation's ``error`` entry, in float64)."""
-    return (state.ref.value(state.k.astype(float) * TS) - meas["x"]) / X100
+def measured_error(ref, k, meas: dict):
+    """(x_ref(t_k) - x_meas)/X100 [-]: the tracking error the controller sees at t_k = k Ts, for
+    the reference ``ref`` and the measurement ``meas`` at t_k (the observation's ``error`` entry,
+    in float64)."""
+    return (ref.value(jnp.asarray(k).astype(float) * TS) - meas["x"]) / X100
 
 
 def lowpass_error(e_lowpass, e, tau: float):
