@@ -1,0 +1,234 @@
+"""The training recipes side by side: every seed's validation curve and held-out result.
+
+    python bench/recipe_pilots.py [--run NAME=TRAIN_DIR[:BENCH_DIR] ...] [--out DIR]
+
+Reads what `epcjax train --recipe` and `epcjax benchmark-policies --recipe-run` wrote (each
+seed's ``log.csv`` and ``summary.json``; the benchmark's ``policies.json``) and writes
+``OUT/summary.json``, ``OUT/summary.md`` (per recipe and seed: the selected policy's stage and
+env steps, its validation score, and on the 16 held-out plants chi with undefined counted 0, the
+plants where chi is defined, chi minus SMC3's with its standard error, the actuation and air
+ratios, the plants meeting all 18 entries and the entries failed most; then each criterion of
+the target against the best any seed reached) and ``OUT/curves.png`` (validation score against
+env steps, one line per seed, the selected policy marked; the held-out chi of every seed beside
+SMC3's and the target's 1.3), and, from one benchmark run (``--budget``, the longer-M0 pilot's,
+which has every controller), where chi goes on the nominal plant: the weighted squares of
+(5.31) split into times, overshoots and eps2, and the chi of every index at its best over those
+policies. Nothing is run: it only reads, so it can run beside training.
+
+Default runs: the shipped ``m0-pwm`` (bench/results/rl/recipe-m0-pwm, benchmarked in
+bench/results/rl/benchmark-recipe-noise0) and every pilot of bench/results/rl/recipe-pilots that
+has a ``benchmark/`` folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+RL = ROOT / "bench" / "results" / "rl"
+PILOTS = RL / "recipe-pilots"
+BUDGET_FROM = PILOTS / "m0-long" / "benchmark"  # the benchmark run with every controller beside the seeds
+SETTINGS = ("randomized", "randomized, noise 0")  # the 16 held-out plants, no noise (one or several noise levels)
+
+
+def default_runs() -> dict[str, tuple[Path, Path]]:
+    runs = {"m0-pwm (shipped)": (RL / "recipe-m0-pwm", RL / "benchmark-recipe-noise0")}
+    for d in sorted(PILOTS.iterdir()):
+        if (d / "benchmark" / "policies.json").exists():
+            runs[d.name] = (d, d / "benchmark")
+    return runs
+
+
+def _shown(path: Path) -> str:
+    """A path relative to the repository where it lies inside it (the result files move with it)."""
+    path = path.resolve()
+    return str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path)
+
+
+def _float(s: str) -> float:
+    try:
+        return float(s)
+    except ValueError:
+        return math.nan
+
+
+def read_log(path: Path) -> list[dict]:
+    """The validation rows of one seed's log.csv: stage, env_steps, val_score (NaN rows dropped)."""
+    with path.open() as f:
+        rows = [dict(stage=r["stage"], env_steps=int(r["env_steps"]), val_score=_float(r["val_score"]))
+                for r in csv.DictReader(f)]  # fmt: skip
+    return [r for r in rows if math.isfinite(r["val_score"])]
+
+
+def read_run(train_dir: Path, bench_dir: Path) -> dict:
+    """One recipe run: per seed the validation curve, the selection and the paired benchmark entry."""
+    summary = json.loads((train_dir / "summary.json").read_text())
+    bench = json.loads((bench_dir / "policies.json").read_text())
+    paired = next(bench["paired"][k] for k in SETTINGS if k in bench["paired"])
+    seeds = {}
+    for s in sorted(summary, key=int):
+        seed_dir = train_dir / f"seed-{s}"
+        best = summary[s]["best"]
+        seeds[s] = {"curve": read_log(seed_dir / "log.csv"), "selected": {k: best[k] for k in
+                    ("stage", "chunk", "env_steps", "score")}, "heldout": paired[f"seed {s}"]}  # fmt: skip
+    return {"train_dir": _shown(train_dir), "bench_dir": _shown(bench_dir), "held_out_keys": bench["held_out_keys"],
+            "integrator": bench["integrator"], "smc3": paired["SMC3"], "seeds": seeds}  # fmt: skip
+
+
+def chi_budget(bench_dir: Path) -> dict:
+    """Where chi (5.31) goes on the nominal plant: per policy of one benchmark run, the weighted
+    squares 1/chi^2 = sum w_i index_i^2 split into the times (T), the overshoots s1..s6 [%] and
+    the two eps2 [%]; and the chi of a composite that takes every index at its best over the
+    policies (what no single one of them reaches)."""
+    from epcjax.control.indices import ENGAGE_S_NAMES, INDEX_NAMES, WEIGHTS
+
+    bench = json.loads((bench_dir / "policies.json").read_text())
+    rows, best = {}, {}
+    for name, pol in bench["policies"].items():
+        m = pol["nominal"]["members"][0]
+        parts = {"T": 0.0, "s": 0.0, "eps2": 0.0}
+        for k in INDEX_NAMES:
+            group = "s" if k in ENGAGE_S_NAMES else "eps2" if k.startswith("eps2") else "T"
+            parts[group] += WEIGHTS[k] * m[k] ** 2
+            best[k] = min(best.get(k, math.inf), m[k])
+        rows[name] = parts
+    composite = sum(WEIGHTS[k] * best[k] ** 2 for k in INDEX_NAMES)
+    return {"bench_dir": _shown(bench_dir), "policies": rows, "composite": best, "composite_sum": composite}
+
+
+def budget_markdown(budget: dict) -> str:
+    lines = ["", f"Where chi goes on the nominal plant (`{budget['bench_dir']}`): "
+             "1/chi^2 = sum w_i index_i^2 (5.31) split into the times, the overshoots s1..s6 (weight 0.75, in %) and "
+             "the two eps2 (0.01, in %); chi >= 1.3 needs a sum <= 0.592.", "",
+             "| policy | chi | sum | times | overshoots | eps2 |", "|---|---|---|---|---|---|"]  # fmt: skip
+    for name, p in budget["policies"].items():
+        total = sum(p.values())
+        lines.append(f"| {name} | {1 / math.sqrt(total):.3f} | {total:.3f} | {p['T']:.3f} | {p['s']:.3f} "
+                     f"| {p['eps2']:.3f} |")  # fmt: skip
+    c = budget["composite_sum"]
+    lines.append(f"| every index at its best over these policies | {1 / math.sqrt(c):.3f} | {c:.3f} | | | |")
+    return "\n".join(lines) + "\n"
+
+
+def _most_failed(entries: dict, k: int = 4) -> str:
+    worst = sorted(((n, e) for e, n in entries.items() if n), reverse=True)[:k]
+    return ", ".join(f"{e} {n}" for n, e in worst) or "-"
+
+
+def _diff(h: dict) -> str:
+    if not h["chi_defined"]:
+        return "-"
+    if h["chi_diff_se"] is None:
+        return f"{h['chi_diff_mean']:+.3f} (1 plant, no standard error)"
+    return f"{h['chi_diff_mean']:+.3f} ± {h['chi_diff_se']:.3f}"
+
+
+def markdown(runs: dict) -> str:
+    lines = ["# Training recipes side by side (`python bench/recipe_pilots.py`)", "",
+             "Held-out: the benchmark's 16 plants, full randomisation, no noise, M0 with the split scheme; "
+             "chi with an undefined chi (a transition never completed) counted 0; ratios to SMC3's on the same "
+             "plants. Validation: the recipe's 3 M0 plants (`split(PRNGKey(80000), 3)`).", "",
+             "| recipe | seed | selected (stage, env steps) | val. score | chi | chi defined on | chi - SMC3 (defined) "
+             "| actuations | air | plants with all 18 | entries failed most (plants) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for name, run in runs.items():
+        smc = run["smc3"]
+        lines.append(f"| {name} | SMC3 | - | - | {smc['chi_mean_nan0']:.3f} | {smc['chi_defined']} | - | 1 | 1 "
+                     f"| {smc['all_spec_plants']} | {_most_failed(smc['entries_failed'])} |")  # fmt: skip
+        for s, seed in run["seeds"].items():
+            h, sel = seed["heldout"], seed["selected"]
+            lines.append(f"| {name} | {s} | {sel['stage']}, {sel['env_steps']:,} | {sel['score']:.3f} "
+                         f"| {h['chi_mean_nan0']:.3f} | {h['chi_defined']} | {_diff(h)} "
+                         f"| {h['actuations_ratio']:.2f} | {h['air_ratio']:.2f} | {h['all_spec_plants']} "
+                         f"| {_most_failed(h['entries_failed'])} |")  # fmt: skip
+    lines += ["", "Per criterion of the target (a seed must meet all of them; 4 of 5 seeds must), the best seed "
+              "of each recipe:", "", "| recipe | plants with all 18 (>= 14) | chi (>= 1.3) "
+              "| chi - SMC3 in SEs (>= 3) | actuations (<= 0.70) | air (<= 1.10) | seeds meeting the target |",
+              "|---|---|---|---|---|---|---|"]  # fmt: skip
+    for name, run in runs.items():
+        hs = [seed["heldout"] for seed in run["seeds"].values()]
+        z = [h["chi_diff_mean"] / h["chi_diff_se"] for h in hs if h["chi_diff_se"]]
+        met = sum(bool(h["target"] and h["target"]["all"]) for h in hs)
+        z_best = f"{max(z):+.1f}" if z else "-"
+        plants, chi = max(h["all_spec_plants"] for h in hs), max(h["chi_mean_nan0"] for h in hs)
+        act, air = min(h["actuations_ratio"] for h in hs), min(h["air_ratio"] for h in hs)
+        lines.append(f"| {name} | {plants} | {chi:.3f} | {z_best} | {act:.2f} | {air:.2f} | {met} of {len(hs)} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(runs: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(13, 4.5), gridspec_kw={"width_ratios": [2, 1]})
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for i, (name, run) in enumerate(runs.items()):
+        c = colours[i % len(colours)]
+        for j, seed in enumerate(run["seeds"].values()):
+            steps = [r["env_steps"] / 1e6 for r in seed["curve"]]
+            ax1.plot(steps, [r["val_score"] for r in seed["curve"]], "-", color=c, alpha=0.6, lw=1,
+                     label=name if j == 0 else None)  # fmt: skip
+            m0 = [r["stage"].startswith("m0") for r in seed["curve"]]  # the M0 stage's validations as triangles
+            ax1.plot([x for x, b in zip(steps, m0) if b], [r["val_score"] for r, b in zip(seed["curve"], m0) if b],
+                     "^", color=c, ms=3, alpha=0.6)  # fmt: skip
+            sel = seed["selected"]
+            ax1.plot(sel["env_steps"] / 1e6, sel["score"], "o", color=c, ms=5)
+            ax2.plot(i + 0.08 * (j - 2), seed["heldout"]["chi_mean_nan0"], "o", color=c)
+        ax2.plot([i - 0.3, i + 0.3], [run["smc3"]["chi_mean_nan0"]] * 2, "k-", lw=1)
+    ax2.axhline(1.3, color="tab:red", ls="--", lw=1, label="target chi 1.3")
+    ax1.set(xlabel="env steps [M] (M1 stage, then M0)", ylabel="validation score (mean chi, undefined = 0)",
+            title="validation on 3 M0 plants; triangle: M0 stage; dot: the selected policy")  # fmt: skip
+    ax1.legend(fontsize=8)
+    ax2.set_xticks(range(len(runs)), list(runs), rotation=20, fontsize=8)
+    ax2.set(ylabel="chi on 16 held-out plants (undefined = 0)", title="every seed; black: SMC3 in the same run")
+    ax2.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--run", action="append", default=[], metavar="NAME=TRAIN_DIR[:BENCH_DIR]",
+                   help="a recipe run (default: the shipped recipe and every benchmarked pilot); BENCH_DIR "
+                        "defaults to TRAIN_DIR/benchmark")  # fmt: skip
+    p.add_argument("--budget", type=Path, default=BUDGET_FROM, metavar="BENCH_DIR",
+                   help="the benchmark run whose nominal plant the chi budget is drawn from (skipped if absent)")
+    p.add_argument("--out", type=Path, default=PILOTS, help=f"output folder (default {PILOTS})")
+    args = p.parse_args(argv)
+    runs = {}
+    for spec in args.run:
+        name, sep, dirs = spec.partition("=")
+        if not sep or not name:
+            p.error(f"--run {spec!r}: expected NAME=TRAIN_DIR[:BENCH_DIR]")
+        train, _, bench = dirs.partition(":")
+        runs[name] = (Path(train), Path(bench) if bench else Path(train) / "benchmark")
+    runs = runs or default_runs()
+    for name, (train, bench) in runs.items():
+        for f in (train / "summary.json", bench / "policies.json"):
+            if not f.exists():
+                p.error(f"--run {name}: {f} does not exist (train with epcjax train --recipe, then benchmark "
+                        f"with epcjax benchmark-policies --recipe-run)")  # fmt: skip
+    data = {name: read_run(*dirs) for name, dirs in runs.items()}
+    args.out.mkdir(parents=True, exist_ok=True)
+    table = markdown(data)
+    if args.budget.joinpath("policies.json").exists():
+        budget = chi_budget(args.budget)
+        data = {"runs": data, "chi_budget": budget}
+        table += budget_markdown(budget)
+    else:
+        data = {"runs": data}
+    (args.out / "summary.json").write_text(json.dumps(data, indent=1) + "\n")
+    (args.out / "summary.md").write_text(table + "\n![validation curves and held-out chi](curves.png)\n")
+    plot(data["runs"], args.out / "curves.png")
+    print(table)
+
+
+if __name__ == "__main__":
+    main()

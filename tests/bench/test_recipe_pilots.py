@@ -1,0 +1,103 @@
+"""bench/recipe_pilots.py reads recipe runs and their benchmarks into one table: on two
+hand-made runs, every figure of the table is the input's, the target row takes each
+criterion's best seed, and a missing run is one argparse error."""
+
+from __future__ import annotations
+
+import csv
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
+import recipe_pilots  # noqa: E402  (bench/recipe_pilots.py)
+
+_FIELDS = ["stage", "chunk", "env_steps", "chunk_s", "eval_return_mean", "eval_return_std", "val_score",
+           "val_spec_met", "val_s"]  # fmt: skip
+
+
+def _paired(chi, defined, diff, se, act, air, all_spec, failed, target_all):
+    return {"n": defined, "chi_mean_nan0": chi, "chi_defined": defined, "chi_diff_mean": diff, "chi_diff_se": se,
+            "actuations_ratio": act, "air_ratio": air, "all_spec_plants": all_spec, "members": 16,
+            "entries_failed": failed, "target": {"all": target_all}}  # fmt: skip
+
+
+def _make_run(root: Path, seeds: dict, setting: str = "randomized") -> Path:
+    """seeds: seed -> (log rows [(stage, env_steps, val_score)], best (stage, chunk, env_steps, score), paired)."""
+    root.mkdir()
+    summary, paired = {}, {"SMC3": _paired(1.0, 16, 0.0, 0.0, 1.0, 1.0, 2, {"eps2_engagement": 16}, None)}
+    for s, (rows, best, entry) in seeds.items():
+        (root / f"seed-{s}").mkdir()
+        with (root / f"seed-{s}" / "log.csv").open("w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(_FIELDS)
+            for k, (stage, steps, val) in enumerate(rows):
+                w.writerow([stage, k, steps, 1.0, -100.0, 1.0, val, 10, 1.0])
+        summary[str(s)] = {"best": dict(zip(("stage", "chunk", "env_steps", "score"), best))}
+        paired[f"seed {s}"] = entry
+    (root / "summary.json").write_text(json.dumps(summary))
+    (root / "benchmark").mkdir()
+    bench = {"held_out_keys": "split(PRNGKey(90000), 16)", "integrator": "split", "paired": {setting: paired}}
+    (root / "benchmark" / "policies.json").write_text(json.dumps(bench))
+    return root
+
+
+def test_table_and_target_row(tmp_path):
+    a = _make_run(tmp_path / "a", {
+        0: ([("m1", 100, 0.25), ("m1", 200, "nan"), ("m0", 300, 0.5)], ("m0", 2, 300, 0.5),
+            _paired(0.75, 12, -0.25, 0.125, 0.5, 2.0, 3, {"T1": 5, "s1": 7, "T2": 0}, False)),
+        1: ([("m1", 100, 0.125)], ("m1", 0, 100, 0.125),
+            _paired(0.0, 0, None, None, 1.5, 0.875, 0, {"T6": 16}, False)),
+        2: ([("m1", 100, 0.0)], ("m1", 0, 100, 0.0),
+            _paired(0.5, 8, -0.5, 0.125, 0.75, 1.0, 1, {"T1": 2}, False)),
+    })  # fmt: skip
+    b = _make_run(tmp_path / "b", {
+        0: ([("m1", 100, 1.5)], ("m1", 0, 100, 1.5), _paired(1.5, 1, 0.5, None, 0.625, 1.25, 15, {}, True)),
+    }, setting="randomized, noise 0")  # a benchmark run at several noise levels names its settings so  # fmt: skip
+    out = tmp_path / "out"
+    recipe_pilots.main(["--run", f"first={a}", "--run", f"second={b}:{b / 'benchmark'}", "--out", str(out),
+                        "--budget", str(tmp_path / "no-budget")])  # fmt: skip
+    data = json.loads((out / "summary.json").read_text())
+    assert [r["env_steps"] for r in data["runs"]["first"]["seeds"]["0"]["curve"]] == [100, 300]  # the NaN row dropped
+    md = (out / "summary.md").read_text()
+    assert "| first | 0 | m0, 300 | 0.500 | 0.750 | 12 | -0.250 ± 0.125 | 0.50 | 2.00 | 3 | s1 7, T1 5 |" in md
+    assert "| first | 1 | m1, 100 | 0.125 | 0.000 | 0 | - | 1.50 | 0.88 | 0 | T6 16 |" in md
+    assert "| second | 0 | m1, 100 | 1.500 | 1.500 | 1 | +0.500 (1 plant, no standard error) | 0.62 | 1.25 | 15 | - |" \
+        in md
+    # best of each criterion over the seeds: max plants, max chi, max z, min actuations, min air
+    assert "| first | 3 | 0.750 | -2.0 | 0.50 | 0.88 | 0 of 3 |" in md
+    assert "| second | 15 | 1.500 | - | 0.62 | 1.25 | 1 of 1 |" in md
+    assert (out / "curves.png").stat().st_size > 10_000
+    assert "chi_budget" not in data and "Where chi goes" not in md
+
+
+def test_missing_run_is_one_error(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        recipe_pilots.main(["--run", f"x={tmp_path / 'nowhere'}", "--out", str(tmp_path / "out")])
+    assert e.value.code == 2
+    assert "summary.json does not exist" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+    with pytest.raises(SystemExit):
+        recipe_pilots.main(["--run", "no-equals-sign"])
+
+
+def test_chi_budget_by_hand(tmp_path):
+    from epcjax.control.indices import INDEX_NAMES
+
+    def member(**nonzero):
+        return {k: 0.0 for k in INDEX_NAMES} | nonzero
+
+    # weights (5.31): times 1, s_k 0.75, eps2 0.01
+    a = member(T1=0.5, s1=1.0, eps2_step=5.0)  # 0.25 + 0.75 + 0.25
+    b = member(T1=0.3, s1=2.0, T6=0.1)  # 0.09 + 3.0 + 0.01
+    pols = {name: {"nominal": {"members": [m]}} for name, m in (("A", a), ("B", b))}
+    (tmp_path / "policies.json").write_text(json.dumps({"policies": pols}))
+    budget = recipe_pilots.chi_budget(tmp_path)
+    assert budget["policies"]["A"] == pytest.approx({"T": 0.25, "s": 0.75, "eps2": 0.25})
+    assert budget["policies"]["B"] == pytest.approx({"T": 0.10, "s": 3.0, "eps2": 0.0})
+    assert budget["composite_sum"] == pytest.approx(0.09 + 0.75 + 0.0)  # T1 0.3, s1 1.0, eps2 0, T6 0
+    md = recipe_pilots.budget_markdown(budget)
+    assert "| A | 0.894 | 1.250 | 0.250 | 0.750 | 0.250 |" in md
+    assert f"| {1 / 0.84 ** 0.5:.3f} | 0.840 |" in md
