@@ -2,8 +2,9 @@
 
     python bench/recipe_pilots.py [--run NAME=TRAIN_DIR[:BENCH_DIR] ...] [--out DIR]
 
-Reads what `epcjax train --recipe` and `epcjax benchmark-policies --recipe-run` wrote (each
-seed's ``log.csv`` and ``summary.json``; the benchmark's ``policies.json``) and writes
+Reads what `epcjax train --recipe` and `epcjax benchmark-policies --recipe-run` wrote (the run's
+``summary.json``, each seed's ``log.csv``; the benchmark's ``policies.json``, its randomised
+setting without noise) and writes
 ``OUT/summary.json``, ``OUT/summary.md`` (per recipe and seed: the selected policy's stage and
 env steps, its validation score, and on the 16 held-out plants chi with undefined counted 0, the
 plants where chi is defined, chi minus SMC3's with its standard error, the actuation and air
@@ -32,7 +33,6 @@ ROOT = Path(__file__).resolve().parents[1]
 RL = ROOT / "bench" / "results" / "rl"
 PILOTS = RL / "recipe-pilots"
 BUDGET_FROM = PILOTS / "m0-long" / "benchmark"  # the benchmark run with every controller beside the seeds
-SETTINGS = ("randomized", "randomized, noise 0")  # the 16 held-out plants, no noise (one or several noise levels)
 
 
 def default_runs() -> dict[str, tuple[Path, Path]]:
@@ -64,18 +64,31 @@ def read_log(path: Path) -> list[dict]:
     return [r for r in rows if math.isfinite(r["val_score"])]
 
 
+def noise_free_setting(bench: dict, bench_dir: Path) -> str:
+    """The benchmark's setting on randomised plants without sensor noise (its name depends on how
+    many noise levels the run had); ValueError naming the run's settings if it has none."""
+    for name, st in bench["settings"].items():
+        if st["randomize"] > 0 and st["noise"] == 0 and name in bench["paired"]:
+            return name
+    found = {n: (st["randomize"], st["noise"]) for n, st in bench["settings"].items()}
+    raise ValueError(f"{bench_dir / 'policies.json'} has no randomised setting without noise "
+                     f"(randomize, noise: {found}); benchmark with --noise 0")  # fmt: skip
+
+
 def read_run(train_dir: Path, bench_dir: Path) -> dict:
     """One recipe run: per seed the validation curve, the selection and the paired benchmark entry."""
     summary = json.loads((train_dir / "summary.json").read_text())
     bench = json.loads((bench_dir / "policies.json").read_text())
-    paired = next(bench["paired"][k] for k in SETTINGS if k in bench["paired"])
+    setting = noise_free_setting(bench, bench_dir)
+    paired = bench["paired"][setting]
     seeds = {}
     for s in sorted(summary, key=int):
         seed_dir = train_dir / f"seed-{s}"
         best = summary[s]["best"]
         seeds[s] = {"curve": read_log(seed_dir / "log.csv"), "selected": {k: best[k] for k in
                     ("stage", "chunk", "env_steps", "score")}, "heldout": paired[f"seed {s}"]}  # fmt: skip
-    return {"train_dir": _shown(train_dir), "bench_dir": _shown(bench_dir), "held_out_keys": bench["held_out_keys"],
+    return {"train_dir": _shown(train_dir), "bench_dir": _shown(bench_dir), "setting": setting,
+            "plants": bench["settings"][setting]["members"], "held_out_keys": bench["held_out_keys"],
             "integrator": bench["integrator"], "smc3": paired["SMC3"], "seeds": seeds}  # fmt: skip
 
 
@@ -90,13 +103,16 @@ def chi_budget(bench_dir: Path) -> dict:
     rows, best = {}, {}
     for name, pol in bench["policies"].items():
         m = pol["nominal"]["members"][0]
-        parts = {"T": 0.0, "s": 0.0, "eps2": 0.0}
+        parts, undefined = {"T": 0.0, "s": 0.0, "eps2": 0.0}, []
         for k in INDEX_NAMES:
+            if m[k] is None or not math.isfinite(m[k]):  # a transition never completed: chi undefined
+                undefined.append(k)
+                continue
             group = "s" if k in ENGAGE_S_NAMES else "eps2" if k.startswith("eps2") else "T"
             parts[group] += WEIGHTS[k] * m[k] ** 2
             best[k] = min(best.get(k, math.inf), m[k])
-        rows[name] = parts
-    composite = sum(WEIGHTS[k] * best[k] ** 2 for k in INDEX_NAMES)
+        rows[name] = {**parts, "undefined": undefined}
+    composite = sum(WEIGHTS[k] * best[k] ** 2 for k in INDEX_NAMES) if len(best) == len(INDEX_NAMES) else math.nan
     return {"bench_dir": _shown(bench_dir), "policies": rows, "composite": best, "composite_sum": composite}
 
 
@@ -106,11 +122,12 @@ def budget_markdown(budget: dict) -> str:
              "the two eps2 (0.01, in %); chi >= 1.3 needs a sum <= 0.592.", "",
              "| policy | chi | sum | times | overshoots | eps2 |", "|---|---|---|---|---|---|"]  # fmt: skip
     for name, p in budget["policies"].items():
-        total = sum(p.values())
-        lines.append(f"| {name} | {1 / math.sqrt(total):.3f} | {total:.3f} | {p['T']:.3f} | {p['s']:.3f} "
-                     f"| {p['eps2']:.3f} |")  # fmt: skip
+        total = p["T"] + p["s"] + p["eps2"]
+        shown = f"undefined ({', '.join(p['undefined'])})" if p["undefined"] else f"{1 / math.sqrt(total):.3f}"
+        lines.append(f"| {name} | {shown} | {total:.3f} | {p['T']:.3f} | {p['s']:.3f} | {p['eps2']:.3f} |")
     c = budget["composite_sum"]
-    lines.append(f"| every index at its best over these policies | {1 / math.sqrt(c):.3f} | {c:.3f} | | | |")
+    if math.isfinite(c):
+        lines.append(f"| every index at its best over these policies | {1 / math.sqrt(c):.3f} | {c:.3f} | | | |")
     return "\n".join(lines) + "\n"
 
 
@@ -128,8 +145,10 @@ def _diff(h: dict) -> str:
 
 
 def markdown(runs: dict) -> str:
+    plants = sorted({(r["plants"], r["held_out_keys"], r["integrator"]) for r in runs.values()})
+    where = "; ".join(f"{n} plants `{keys}`, integrator `{integ}`" for n, keys, integ in plants)
     lines = ["# Training recipes side by side (`python bench/recipe_pilots.py`)", "",
-             "Held-out: the benchmark's 16 plants, full randomisation, no noise, M0 with the split scheme; "
+             f"Held-out: the benchmark's randomised plants without sensor noise ({where}); "
              "chi with an undefined chi (a transition never completed) counted 0; ratios to SMC3's on the same "
              "plants. Validation: the recipe's 3 M0 plants (`split(PRNGKey(80000), 3)`).", "",
              "| recipe | seed | selected (stage, env steps) | val. score | chi | chi defined on | chi - SMC3 (defined) "
@@ -215,7 +234,10 @@ def main(argv=None) -> None:
             if not f.exists():
                 p.error(f"--run {name}: {f} does not exist (train with epcjax train --recipe, then benchmark "
                         f"with epcjax benchmark-policies --recipe-run)")  # fmt: skip
-    data = {name: read_run(*dirs) for name, dirs in runs.items()}
+    try:
+        data = {name: read_run(*dirs) for name, dirs in runs.items()}
+    except ValueError as e:
+        p.error(str(e))
     args.out.mkdir(parents=True, exist_ok=True)
     table = markdown(data)
     if args.budget.joinpath("policies.json").exists():

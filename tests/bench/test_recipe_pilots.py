@@ -24,7 +24,7 @@ def _paired(chi, defined, diff, se, act, air, all_spec, failed, target_all):
             "entries_failed": failed, "target": {"all": target_all}}  # fmt: skip
 
 
-def _make_run(root: Path, seeds: dict, setting: str = "randomized") -> Path:
+def _make_run(root: Path, seeds: dict, setting: str = "randomized", noise: float = 0.0) -> Path:
     """seeds: seed -> (log rows [(stage, env_steps, val_score)], best (stage, chunk, env_steps, score), paired)."""
     root.mkdir()
     summary, paired = {}, {"SMC3": _paired(1.0, 16, 0.0, 0.0, 1.0, 1.0, 2, {"eps2_engagement": 16}, None)}
@@ -39,7 +39,12 @@ def _make_run(root: Path, seeds: dict, setting: str = "randomized") -> Path:
         paired[f"seed {s}"] = entry
     (root / "summary.json").write_text(json.dumps(summary))
     (root / "benchmark").mkdir()
-    bench = {"held_out_keys": "split(PRNGKey(90000), 16)", "integrator": "split", "paired": {setting: paired}}
+    noisy = {**paired, "SMC3": {**paired["SMC3"], "chi_mean_nan0": -1.0}}  # must never be read
+    bench = {"held_out_keys": "split(PRNGKey(90000), 16)", "integrator": "split",
+             "settings": {"nominal": {"randomize": 0.0, "noise": 0.0, "members": 1},
+                          f"{setting} noisy": {"randomize": 1.0, "noise": 0.25, "members": 16},
+                          setting: {"randomize": 1.0, "noise": noise, "members": 16}},
+             "paired": {f"{setting} noisy": noisy, setting: paired}}  # fmt: skip
     (root / "benchmark" / "policies.json").write_text(json.dumps(bench))
     return root
 
@@ -71,6 +76,8 @@ def test_table_and_target_row(tmp_path):
     assert "| second | 15 | 1.500 | - | 0.62 | 1.25 | 1 of 1 |" in md
     assert (out / "curves.png").stat().st_size > 10_000
     assert "chi_budget" not in data and "Where chi goes" not in md
+    assert "-1.000" not in md  # the noisy setting is not the one read
+    assert "(16 plants `split(PRNGKey(90000), 16)`, integrator `split`)" in md
 
 
 def test_missing_run_is_one_error(tmp_path, capsys):
@@ -81,6 +88,11 @@ def test_missing_run_is_one_error(tmp_path, capsys):
     assert not (tmp_path / "out").exists()
     with pytest.raises(SystemExit):
         recipe_pilots.main(["--run", "no-equals-sign"])
+    noisy = _make_run(tmp_path / "noisy", {0: ([("m1", 100, 0.5)], ("m1", 0, 100, 0.5),
+                                              _paired(0.5, 8, -0.5, 0.125, 1.0, 1.0, 0, {}, False))}, noise=0.1)
+    with pytest.raises(SystemExit) as e:
+        recipe_pilots.main(["--run", f"n={noisy}", "--out", str(tmp_path / "out")])
+    assert e.value.code == 2 and "no randomised setting without noise" in capsys.readouterr().err
 
 
 def test_chi_budget_by_hand(tmp_path):
@@ -92,12 +104,17 @@ def test_chi_budget_by_hand(tmp_path):
     # weights (5.31): times 1, s_k 0.75, eps2 0.01
     a = member(T1=0.5, s1=1.0, eps2_step=5.0)  # 0.25 + 0.75 + 0.25
     b = member(T1=0.3, s1=2.0, T6=0.1)  # 0.09 + 3.0 + 0.01
-    pols = {name: {"nominal": {"members": [m]}} for name, m in (("A", a), ("B", b))}
+    # C: every index 1 but these; T (8 x 1 + 0.04), s (5 x 0.75 + 3.0), eps2 (0.01 + 1.0); T3 undefined
+    c = {k: 1.0 for k in INDEX_NAMES} | {"T0-95%": 0.2, "s6": 2.0, "eps2_engagement": 10.0, "T3": None}
+    pols = {name: {"nominal": {"members": [m]}} for name, m in (("A", a), ("B", b), ("C", c))}
     (tmp_path / "policies.json").write_text(json.dumps({"policies": pols}))
     budget = recipe_pilots.chi_budget(tmp_path)
-    assert budget["policies"]["A"] == pytest.approx({"T": 0.25, "s": 0.75, "eps2": 0.25})
-    assert budget["policies"]["B"] == pytest.approx({"T": 0.10, "s": 3.0, "eps2": 0.0})
-    assert budget["composite_sum"] == pytest.approx(0.09 + 0.75 + 0.0)  # T1 0.3, s1 1.0, eps2 0, T6 0
+    parts = {n: ({g: p[g] for g in ("T", "s", "eps2")}, p["undefined"]) for n, p in budget["policies"].items()}
+    assert parts["A"][0] == pytest.approx({"T": 0.25, "s": 0.75, "eps2": 0.25}) and parts["A"][1] == []
+    assert parts["B"][0] == pytest.approx({"T": 0.10, "s": 3.0, "eps2": 0.0}) and parts["B"][1] == []
+    assert parts["C"][0] == pytest.approx({"T": 8.04, "s": 6.75, "eps2": 1.01}) and parts["C"][1] == ["T3"]
+    assert budget["composite_sum"] == pytest.approx(0.09 + 0.75 + 0.0)  # T1 0.3, s1 1.0, eps2 0, T6 0, T3 0
     md = recipe_pilots.budget_markdown(budget)
     assert "| A | 0.894 | 1.250 | 0.250 | 0.750 | 0.250 |" in md
     assert f"| {1 / 0.84 ** 0.5:.3f} | 0.840 |" in md
+    assert "| C | undefined (T3) | 15.800 | 8.040 | 6.750 | 1.010 |" in md
