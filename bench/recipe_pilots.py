@@ -4,17 +4,17 @@
 
 Reads what `epcjax train --recipe` and `epcjax benchmark-policies --recipe-run` wrote (the run's
 ``summary.json``, each seed's ``log.csv``; the benchmark's ``policies.json``, its randomised
-setting without noise) and writes
-``OUT/summary.json``, ``OUT/summary.md`` (per recipe and seed: the selected policy's stage and
-env steps, its validation score, and on the 16 held-out plants chi with undefined counted 0, the
-plants where chi is defined, chi minus SMC3's with its standard error, the actuation and air
-ratios, the plants meeting all 18 entries and the entries failed most; then each criterion of
-the target against the best any seed reached) and ``OUT/curves.png`` (validation score against
-env steps, one line per seed, the selected policy marked; the held-out chi of every seed beside
-SMC3's and the target's 1.3), and, from one benchmark run (``--budget``, the longer-M0 pilot's,
-which has every controller), where chi goes on the nominal plant: the weighted squares of
-(5.31) split into times, overshoots and eps2, and the chi of every index at its best over those
-policies. Nothing is run: it only reads, so it can run beside training.
+setting without noise) and writes ``OUT/summary.json``, ``OUT/summary.md`` (per recipe and seed:
+the selected policy's stage and env steps, its validation score, and on the held-out plants chi
+with undefined counted 0, the plants where chi is defined, chi minus SMC3's with its standard
+error, the actuation and air ratios, the plants meeting all 18 entries and the entries failed
+most; then each criterion of the target, `training.benchmark.TARGET`, against the best seed of
+each recipe) and ``OUT/curves.png`` (validation score against env steps, one line per seed, the
+selected policy marked; the held-out chi of every seed beside SMC3's and the target's chi), and,
+from one benchmark run (``--budget``, the longer-M0 pilot's, which has every controller), where
+chi goes on the nominal plant: the weighted squares of (5.31) split into times, overshoots and
+eps2, and the chi of every index at its best over those policies. Nothing is run: it only reads,
+so it can run beside training.
 
 Default runs: the shipped ``m0-pwm`` (bench/results/rl/recipe-m0-pwm, benchmarked in
 bench/results/rl/benchmark-recipe-noise0) and every pilot of bench/results/rl/recipe-pilots that
@@ -97,7 +97,7 @@ def chi_budget(bench_dir: Path) -> dict:
     squares 1/chi^2 = sum w_i index_i^2 split into the times (T), the overshoots s1..s6 [%] and
     the two eps2 [%]; and the chi of a composite that takes every index at its best over the
     policies (what no single one of them reaches)."""
-    from epcjax.control.indices import ENGAGE_S_NAMES, INDEX_NAMES, WEIGHTS
+    from epcjax.control.indices import ENGAGE_S_NAMES, INDEX_NAMES, WEIGHTS, chi
 
     bench = json.loads((bench_dir / "policies.json").read_text())
     rows, best = {}, {}
@@ -111,23 +111,25 @@ def chi_budget(bench_dir: Path) -> dict:
             group = "s" if k in ENGAGE_S_NAMES else "eps2" if k.startswith("eps2") else "T"
             parts[group] += WEIGHTS[k] * m[k] ** 2
             best[k] = min(best.get(k, math.inf), m[k])
-        rows[name] = {**parts, "undefined": undefined}
-    composite = sum(WEIGHTS[k] * best[k] ** 2 for k in INDEX_NAMES) if len(best) == len(INDEX_NAMES) else math.nan
-    return {"bench_dir": _shown(bench_dir), "policies": rows, "composite": best, "composite_sum": composite}
+        rows[name] = {**parts, "undefined": undefined, "chi": math.nan if undefined else chi(m)}
+    composite = chi(best) if len(best) == len(INDEX_NAMES) else math.nan
+    return {"bench_dir": _shown(bench_dir), "policies": rows, "composite": best, "composite_chi": composite}
 
 
 def budget_markdown(budget: dict) -> str:
+    from training.benchmark import TARGET
+
     lines = ["", f"Where chi goes on the nominal plant (`{budget['bench_dir']}`): "
              "1/chi^2 = sum w_i index_i^2 (5.31) split into the times, the overshoots s1..s6 (weight 0.75, in %) and "
-             "the two eps2 (0.01, in %); chi >= 1.3 needs a sum <= 0.592.", "",
+             f"the two eps2 (0.01, in %); chi >= {TARGET['chi']} needs a sum <= {TARGET['chi'] ** -2:.3f}.", "",
              "| policy | chi | sum | times | overshoots | eps2 |", "|---|---|---|---|---|---|"]  # fmt: skip
     for name, p in budget["policies"].items():
         total = p["T"] + p["s"] + p["eps2"]
-        shown = f"undefined ({', '.join(p['undefined'])})" if p["undefined"] else f"{1 / math.sqrt(total):.3f}"
+        shown = f"undefined ({', '.join(p['undefined'])})" if p["undefined"] else f"{p['chi']:.3f}"
         lines.append(f"| {name} | {shown} | {total:.3f} | {p['T']:.3f} | {p['s']:.3f} | {p['eps2']:.3f} |")
-    c = budget["composite_sum"]
+    c = budget["composite_chi"]
     if math.isfinite(c):
-        lines.append(f"| every index at its best over these policies | {1 / math.sqrt(c):.3f} | {c:.3f} | | | |")
+        lines.append(f"| every index at its best over these policies | {c:.3f} | {c ** -2:.3f} | | | |")
     return "\n".join(lines) + "\n"
 
 
@@ -145,6 +147,8 @@ def _diff(h: dict) -> str:
 
 
 def markdown(runs: dict) -> str:
+    from training.benchmark import TARGET
+
     plants = sorted({(r["plants"], r["held_out_keys"], r["integrator"]) for r in runs.values()})
     where = "; ".join(f"{n} plants `{keys}`, integrator `{integ}`" for n, keys, integ in plants)
     lines = ["# Training recipes side by side (`python bench/recipe_pilots.py`)", "",
@@ -165,9 +169,10 @@ def markdown(runs: dict) -> str:
                          f"| {h['actuations_ratio']:.2f} | {h['air_ratio']:.2f} | {h['all_spec_plants']} "
                          f"| {_most_failed(h['entries_failed'])} |")  # fmt: skip
     lines += ["", "Per criterion of the target (a seed must meet all of them; 4 of 5 seeds must), the best seed "
-              "of each recipe:", "", "| recipe | plants with all 18 (>= 14) | chi (>= 1.3) "
-              "| chi - SMC3 in SEs (>= 3) | actuations (<= 0.70) | air (<= 1.10) | seeds meeting the target |",
-              "|---|---|---|---|---|---|---|"]  # fmt: skip
+              "of each recipe:", "", f"| recipe | plants with all 18 (>= {TARGET['all_spec_fraction']:.1%} of them) "
+              f"| chi (>= {TARGET['chi']}) | chi - SMC3 in SEs (>= {TARGET['chi_gain_se']}) "
+              f"| actuations (<= {TARGET['actuations_ratio']:.2f}) | air (<= {TARGET['air_ratio']:.2f}) "
+              "| seeds meeting the target |", "|---|---|---|---|---|---|---|"]  # fmt: skip
     for name, run in runs.items():
         hs = [seed["heldout"] for seed in run["seeds"].values()]
         z = [h["chi_diff_mean"] / h["chi_diff_se"] for h in hs if h["chi_diff_se"]]
@@ -181,6 +186,8 @@ def markdown(runs: dict) -> str:
 
 def plot(runs: dict, path: Path) -> None:
     import matplotlib
+
+    from training.benchmark import TARGET
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -200,7 +207,7 @@ def plot(runs: dict, path: Path) -> None:
             ax1.plot(sel["env_steps"] / 1e6, sel["score"], "o", color=c, ms=5)
             ax2.plot(i + 0.08 * (j - 2), seed["heldout"]["chi_mean_nan0"], "o", color=c)
         ax2.plot([i - 0.3, i + 0.3], [run["smc3"]["chi_mean_nan0"]] * 2, "k-", lw=1)
-    ax2.axhline(1.3, color="tab:red", ls="--", lw=1, label="target chi 1.3")
+    ax2.axhline(TARGET["chi"], color="tab:red", ls="--", lw=1, label=f"target chi {TARGET['chi']}")
     ax1.set(xlabel="env steps [M] (M1 stage, then M0)", ylabel="validation score (mean chi, undefined = 0)",
             title="validation on 3 M0 plants; triangle: M0 stage; dot: the selected policy")  # fmt: skip
     ax1.legend(fontsize=8)
@@ -239,16 +246,13 @@ def main(argv=None) -> None:
     except ValueError as e:
         p.error(str(e))
     args.out.mkdir(parents=True, exist_ok=True)
-    table = markdown(data)
+    out, table = {"runs": data}, markdown(data)
     if args.budget.joinpath("policies.json").exists():
-        budget = chi_budget(args.budget)
-        data = {"runs": data, "chi_budget": budget}
-        table += budget_markdown(budget)
-    else:
-        data = {"runs": data}
-    (args.out / "summary.json").write_text(json.dumps(data, indent=1) + "\n")
+        out["chi_budget"] = chi_budget(args.budget)
+        table += budget_markdown(out["chi_budget"])
+    (args.out / "summary.json").write_text(json.dumps(out, indent=1) + "\n")
     (args.out / "summary.md").write_text(table + "\n![validation curves and held-out chi](curves.png)\n")
-    plot(data["runs"], args.out / "curves.png")
+    plot(data, args.out / "curves.png")
     print(table)
 
 

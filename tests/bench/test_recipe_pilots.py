@@ -113,7 +113,7 @@ def test_chi_budget_by_hand(tmp_path):
     assert parts["A"][0] == pytest.approx({"T": 0.25, "s": 0.75, "eps2": 0.25}) and parts["A"][1] == []
     assert parts["B"][0] == pytest.approx({"T": 0.10, "s": 3.0, "eps2": 0.0}) and parts["B"][1] == []
     assert parts["C"][0] == pytest.approx({"T": 8.04, "s": 6.75, "eps2": 1.01}) and parts["C"][1] == ["T3"]
-    assert budget["composite_sum"] == pytest.approx(0.09 + 0.75 + 0.0)  # T1 0.3, s1 1.0, eps2 0, T6 0, T3 0
+    assert budget["composite_chi"] == pytest.approx((0.09 + 0.75 + 0.0) ** -0.5)  # T1 0.3, s1 1.0, eps2 0, T6 0, T3 0
     md = recipe_pilots.budget_markdown(budget)
     assert "| A | 0.894 | 1.250 | 0.250 | 0.750 | 0.250 |" in md
     assert f"| {1 / 0.84 ** 0.5:.3f} | 0.840 |" in md
