@@ -11,8 +11,8 @@ error, the actuation and air ratios, the plants meeting all 18 entries and the e
 most; then each criterion of the target, `training.benchmark.TARGET`, against the best seed of
 each recipe) and ``OUT/curves.png`` (validation score against env steps, one line per seed, the
 selected policy marked; the held-out chi of every seed beside SMC3's and the target's chi), and,
-from one benchmark run (``--budget``, the longer-M0 pilot's, which has every controller), where
-chi goes on the nominal plant: the weighted squares of (5.31) split into times, overshoots and
+from benchmark runs (``--budget``, repeatable; the longer-M0 pilot's, which has every controller,
+and the overshoot pilot's), where chi goes on the nominal plant: the weighted squares of (5.31) split into times, overshoots and
 eps2, and the chi of every index at its best over those policies. Nothing is run: it only reads,
 so it can run beside training.
 
@@ -32,7 +32,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 RL = ROOT / "bench" / "results" / "rl"
 PILOTS = RL / "recipe-pilots"
-BUDGET_FROM = PILOTS / "m0-long" / "benchmark"  # the benchmark run with every controller beside the seeds
+# the benchmark runs of the chi budget: the longer-M0 pilot's has every controller beside its seeds
+BUDGET_FROM = [PILOTS / "m0-long" / "benchmark", PILOTS / "m0-overshoot" / "benchmark"]
 
 
 def default_runs() -> dict[str, tuple[Path, Path]]:
@@ -92,34 +93,39 @@ def read_run(train_dir: Path, bench_dir: Path) -> dict:
             "integrator": bench["integrator"], "smc3": paired["SMC3"], "seeds": seeds}  # fmt: skip
 
 
-def chi_budget(bench_dir: Path) -> dict:
-    """Where chi (5.31) goes on the nominal plant: per policy of one benchmark run, the weighted
+def chi_budget(bench_dirs: Path | list[Path]) -> dict:
+    """Where chi (5.31) goes on the nominal plant: per policy of the benchmark runs, the weighted
     squares 1/chi^2 = sum w_i index_i^2 split into the times (T), the overshoots s1..s6 [%] and
-    the two eps2 [%]; and the chi of a composite that takes every index at its best over the
-    policies (what no single one of them reaches)."""
+    the two eps2 [%]; and the chi of a composite that takes every index at its best over all those
+    policies (what no single one of them reaches). With several runs a policy is named ``NAME
+    (RUN)``, RUN the folder that holds the run's ``benchmark/``."""
     from epcjax.control.indices import ENGAGE_S_NAMES, INDEX_NAMES, WEIGHTS, chi
 
-    bench = json.loads((bench_dir / "policies.json").read_text())
+    dirs = [bench_dirs] if isinstance(bench_dirs, Path) else list(bench_dirs)
     rows, best = {}, {}
-    for name, pol in bench["policies"].items():
-        m = pol["nominal"]["members"][0]
-        parts, undefined = {"T": 0.0, "s": 0.0, "eps2": 0.0}, []
-        for k in INDEX_NAMES:
-            if m[k] is None or not math.isfinite(m[k]):  # a transition never completed: chi undefined
-                undefined.append(k)
-                continue
-            group = "s" if k in ENGAGE_S_NAMES else "eps2" if k.startswith("eps2") else "T"
-            parts[group] += WEIGHTS[k] * m[k] ** 2
-            best[k] = min(best.get(k, math.inf), m[k])
-        rows[name] = {**parts, "undefined": undefined, "chi": math.nan if undefined else chi(m)}
+    for bench_dir in dirs:
+        bench = json.loads((bench_dir / "policies.json").read_text())
+        for name, pol in bench["policies"].items():
+            m = pol["nominal"]["members"][0]
+            parts, undefined = {"T": 0.0, "s": 0.0, "eps2": 0.0}, []
+            for k in INDEX_NAMES:
+                if m[k] is None or not math.isfinite(m[k]):  # a transition never completed: chi undefined
+                    undefined.append(k)
+                    continue
+                group = "s" if k in ENGAGE_S_NAMES else "eps2" if k.startswith("eps2") else "T"
+                parts[group] += WEIGHTS[k] * m[k] ** 2
+                best[k] = min(best.get(k, math.inf), m[k])
+            label = f"{name} ({bench_dir.resolve().parent.name})" if len(dirs) > 1 else name
+            rows[label] = {**parts, "undefined": undefined, "chi": math.nan if undefined else chi(m)}
     composite = chi(best) if len(best) == len(INDEX_NAMES) else math.nan
-    return {"bench_dir": _shown(bench_dir), "policies": rows, "composite": best, "composite_chi": composite}
+    return {"bench_dirs": [_shown(d) for d in dirs], "policies": rows, "composite": best, "composite_chi": composite}
 
 
 def budget_markdown(budget: dict) -> str:
     from training.benchmark import TARGET
 
-    lines = ["", f"Where chi goes on the nominal plant (`{budget['bench_dir']}`): "
+    runs = ", ".join(f"`{d}`" for d in budget["bench_dirs"])
+    lines = ["", f"Where chi goes on the nominal plant ({runs}): "
              "1/chi^2 = sum w_i index_i^2 (5.31) split into the times, the overshoots s1..s6 (weight 0.75, in %) and "
              f"the two eps2 (0.01, in %); chi >= {TARGET['chi']} needs a sum <= {TARGET['chi'] ** -2:.3f}.", "",
              "| policy | chi | sum | times | overshoots | eps2 |", "|---|---|---|---|---|---|"]  # fmt: skip
@@ -224,8 +230,9 @@ def main(argv=None) -> None:
     p.add_argument("--run", action="append", default=[], metavar="NAME=TRAIN_DIR[:BENCH_DIR]",
                    help="a recipe run (default: the shipped recipe and every benchmarked pilot); BENCH_DIR "
                         "defaults to TRAIN_DIR/benchmark")  # fmt: skip
-    p.add_argument("--budget", type=Path, default=BUDGET_FROM, metavar="BENCH_DIR",
-                   help="the benchmark run whose nominal plant the chi budget is drawn from (skipped if absent)")
+    p.add_argument("--budget", type=Path, action="append", default=None, metavar="BENCH_DIR",
+                   help="a benchmark run whose nominal plant the chi budget is drawn from (repeatable; those absent "
+                        "are skipped; default: " + ", ".join(_shown(d) for d in BUDGET_FROM) + ")")  # fmt: skip
     p.add_argument("--out", type=Path, default=PILOTS, help=f"output folder (default {PILOTS})")
     args = p.parse_args(argv)
     runs = {}
@@ -247,8 +254,9 @@ def main(argv=None) -> None:
         p.error(str(e))
     args.out.mkdir(parents=True, exist_ok=True)
     out, table = {"runs": data}, markdown(data)
-    if args.budget.joinpath("policies.json").exists():
-        out["chi_budget"] = chi_budget(args.budget)
+    budget_dirs = [d for d in (args.budget or BUDGET_FROM) if d.joinpath("policies.json").exists()]
+    if budget_dirs:
+        out["chi_budget"] = chi_budget(budget_dirs)
         table += budget_markdown(out["chi_budget"])
     (args.out / "summary.json").write_text(json.dumps(out, indent=1) + "\n")
     (args.out / "summary.md").write_text(table + "\n![validation curves and held-out chi](curves.png)\n")

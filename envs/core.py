@@ -39,7 +39,7 @@ from .observations import (IdealSensor, Sensor, UniformNoise, lowpass_error, mea
 from .params import MODELS, TS, EnvParams, EnvState, fast_config
 from .randomisation import DomainRandomisation, NominalPlant, PlantSampler, episode_length, episode_reference
 from .randomisation import initial_stroke
-from .rewards import actuations, band_excess, load_air, reward, tracking_error
+from .rewards import actuations, band_excess, load_air, overshoot, overshoot_peak, reward, tracking_error
 
 # the names of the env's surface that callers import from `envs.core`
 from .actions import action_of_flow, flow_to_duty, signed_to_duty  # noqa: F401
@@ -210,6 +210,7 @@ class ClutchCore(Environment):
             horizon=episode_length(k_len, params), flow_debt=_f(0.0),
             # the filter starts settled on the first measured error
             e_lowpass=measured_error(ref, 0, meas) if self.error_lowpass > 0 else _f(0.0),
+            overshoot_peak=overshoot(ref, 0.0, y[plant.state_names.index("x_pst")]),
         )  # fmt: skip
         obs = self._observe(state, meas)
         return obs, eqx.tree_at(lambda s: s.obs, state, obs)
@@ -282,7 +283,8 @@ class ClutchCore(Environment):
         e = tracking_error(state.ref, t1, x1)
         n_act = actuations(state.on, state.t_off, cmd.on)
         air = load_air(y1[n:] - state.y[n:])
-        r, terms = reward(e, n_act, air, ic1, params, band_excess(state.ref, t1, x1))
+        peak_before, peak = overshoot_peak(state.ref, t0, t1, state.overshoot_peak, x1)
+        r, terms = reward(e, n_act, air, ic1, params, band_excess(state.ref, t1, x1), peak, peak_before)
         # next observation
         k1 = state.k + 1
         meas = self.sensor(plant, y1, key, params)
@@ -294,6 +296,7 @@ class ClutchCore(Environment):
             on=cmd.on, t_off=cmd.t_off, ret=state.ret + r, n_act=state.n_act + n_act,
             air=state.air + air, n_ic1=state.n_ic1 + ic1.astype(jnp.int32), failed=failure, obs=state.obs,
             meas=meas_vector(meas), horizon=state.horizon, flow_debt=debt, e_lowpass=e_lowpass,
+            overshoot_peak=peak,
         )  # fmt: skip
         obs = self._observe(nxt, meas)
         nxt = eqx.tree_at(lambda s: s.obs, nxt, obs)

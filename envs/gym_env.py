@@ -7,7 +7,7 @@ max_episode_steps=3600)``. Keyword arguments (all documented in `build`):
   `ClutchCore` fields;
 * reference (``"random"``, ``"step"``, ``"engagement"`` or a `Reference`), episode_steps,
   noise, randomize, length_jitter, x0_jitter, the reward weights w_track, w_pos, w_act, w_air,
-  w_ic1, w_band, config (a `SolverConfig`), smoothing: `EnvParams` fields.
+  w_ic1, w_band, w_over, config (a `SolverConfig`), smoothing: `EnvParams` fields.
 
 Seeding: ``reset(seed=s)`` starts the PRNG chain at ``jax.random.PRNGKey(s)``; every step
 splits it. After an episode ends, ``reset()`` without a seed continues with the initial state
@@ -33,7 +33,7 @@ TEST_STEPS = {"step": 1800, "engagement": 3600}  # the Section 5.6 tests: 9 s an
 CORE_KEYS = ("model", "action", "pwm", "currents", "error_lowpass", "n_preview", "preview_stride", "integrator",
              "rk4_substeps", "queue", "n_sub")
 PARAM_KEYS = ("noise", "randomize", "length_jitter", "x0_jitter", "w_track", "w_pos", "w_act", "w_air", "w_ic1", "w_band",
-              "pulse_fraction", "config", "smoothing", "plant")  # fmt: skip
+              "w_over", "pulse_fraction", "config", "smoothing", "plant")  # fmt: skip
 
 
 def build(model: str = "m1", action: str | ActionCoding | None = None, reference: Any = "random",
@@ -49,7 +49,7 @@ def build(model: str = "m1", action: str | ActionCoding | None = None, reference
         episode_steps: episode length in 5 ms intervals (default 300; 1800/3600 for the tests).
         kw: `ClutchCore` fields (pwm, currents, error_lowpass, n_preview, preview_stride, integrator,
             rk4_substeps, queue, n_sub) and `EnvParams` fields (noise, randomize, length_jitter, x0_jitter,
-            w_track, w_pos, w_act, w_air, w_ic1, w_band, pulse_fraction, config, smoothing, plant).
+            w_track, w_pos, w_act, w_air, w_ic1, w_band, w_over, pulse_fraction, config, smoothing, plant).
     """
     unknown = set(kw) - set(CORE_KEYS) - set(PARAM_KEYS)
     if unknown:

@@ -60,6 +60,9 @@ class EnvParams(eqx.Module):
         w_ic1: cost per IC1 projection [-].
         w_band: cost per unit of `envs.rewards.band_excess` (|e| beyond 4 % of X100 once the
             reference has settled for 0.3 s: the Section 5.6 band) per step [-]; 0 = off.
+        w_over: cost per %^2 of the largest overshoot of each reference segment entered
+            downwards (`envs.rewards.overshoot`: the s_k of Table 5.1), charged as it grows
+            [1/%^2]; 0 = off.
         max_steps: episode length in control intervals (5 ms each) [-].
         ref_mode: 0 random family, 1 step test, 2 engagement test, 3 ``custom_ref``.
         custom_ref: the reference of ref_mode 3 (a `Reference` with `N_SEGMENTS` segments).
@@ -84,6 +87,7 @@ class EnvParams(eqx.Module):
     w_air: Float[Array, ""] = _leaf(1.0)
     w_ic1: Float[Array, ""] = _leaf(0.1)
     w_band: Float[Array, ""] = _leaf(0.0)
+    w_over: Float[Array, ""] = _leaf(0.0)
     max_steps: Int[Array, ""] = _ileaf(300)
     ref_mode: Int[Array, ""] = _ileaf(0)
     custom_ref: Reference = eqx.field(default_factory=step_test)
@@ -104,7 +108,7 @@ class EnvParams(eqx.Module):
         def concrete(name):
             return is_concrete(getattr(self, name))
 
-        for name in ("w_track", "w_pos", "w_act", "w_air", "w_ic1", "w_band", "noise", "x0_jitter"):
+        for name in ("w_track", "w_pos", "w_act", "w_air", "w_ic1", "w_band", "w_over", "noise", "x0_jitter"):
             if not concrete(name):
                 continue
             v = np.asarray(getattr(self, name))
@@ -181,6 +185,8 @@ class EnvState(eqx.Module):
             (``"flow"`` action with ``pulse_fraction > 0``; else 0).
         e_lowpass: the measured tracking error (x_ref - x_meas)/X100, low-passed with the core's
             ``error_lowpass`` time constant (`envs.observations.lowpass_error`; 0 without one).
+        overshoot_peak: the largest overshoot of the reference's current segment so far
+            (`envs.rewards.overshoot_peak`) [-], for the ``w_over`` term.
     """
 
     k: Int[Array, ""]
@@ -201,3 +207,4 @@ class EnvState(eqx.Module):
     horizon: Int[Array, ""]
     flow_debt: Float[Array, ""]
     e_lowpass: Float[Array, ""]
+    overshoot_peak: Float[Array, ""]

@@ -36,6 +36,21 @@ def pytest_xdist_make_scheduler(config, log):
 
 
 @pytest.fixture(scope="session")
+def hand_reference():
+    """A 12-segment `Reference` by hand: hold at 5 mm (0-1 s); jump down to 2 mm (1-2 s); a ramp
+    on without a jump, -1 mm/s (2-3 s); jump up to 8 mm (3-3.5 s); a hold entered without a jump
+    (3.5-4 s); a ramp up without a jump, 2 mm/s (4-5 s); then padding segments from 6 s on."""
+    import numpy as np
+
+    from epcjax.control.sequences import N_SEGMENTS, Reference
+
+    t, x, s = [0.0, 1.0, 2.0, 3.0, 3.5, 4.0], [5e-3, 2e-3, 2e-3, 8e-3, 8e-3, 8e-3], [0.0, 0.0, -1e-3, 0.0, 0.0, 2e-3]
+    pad = N_SEGMENTS - len(t)
+    return Reference(np.asarray(t + [6.0 + i for i in range(pad)]), np.asarray(x + [1e-2] * pad),
+                     np.asarray(s + [0.0] * pad), horizon=5.0)  # fmt: skip
+
+
+@pytest.fixture(scope="session")
 def models():
     return {
         "m0": epcjax.make_model("m0"),

@@ -61,14 +61,27 @@ class Reference(eqx.Module):
         if not np.all(np.asarray(self.horizon) > 0):
             raise ValueError(f"Reference.horizon must be > 0 s, got {np.asarray(self.horizon)}")
 
-    def _segment(self, t):
+    def segment(self, t) -> Array:
+        """The index of the segment that holds time t [s] (int; 0 before ``t_start[1]``)."""
         i = jnp.searchsorted(self.t_start, t + _EPS_T, side="right") - 1
         return jnp.clip(i, 0, self.t_start.shape[-1] - 1)
+
+    def entry_direction(self, t) -> Array:
+        """How the reference entered the segment that holds t: +1 up, -1 down, 0 neither [-].
+
+        The sign of the jump at the segment's start, or of its slope where it starts without a
+        jump (a continuous ramp); 0 on a hold entered without a jump and on the first segment
+        when it is a hold. Jumps below 1 um count as none."""
+        i = self.segment(t)
+        prev = jnp.maximum(i - 1, 0)
+        end_prev = self.x_start[prev] + self.slope[prev] * (self.t_start[i] - self.t_start[prev])
+        jump = jnp.where(i > 0, self.x_start[i] - end_prev, 0.0)
+        return jnp.where(jnp.abs(jump) > 1e-6, jnp.sign(jump), jnp.sign(self.slope[i]))
 
     def __call__(self, t) -> RefSample:
         """x_d(t) [m] and its derivatives as a `RefSample`."""
         t = jnp.asarray(t, dtype=float)
-        i = self._segment(t)
+        i = self.segment(t)
         r = self.x_start[i] + self.slope[i] * (t - self.t_start[i])
         z = jnp.zeros_like(r)
         return RefSample(r=r, r1=self.slope[i] * jnp.ones_like(r), r2=z, r3=z)
@@ -76,7 +89,7 @@ class Reference(eqx.Module):
     def value(self, t) -> Array:
         """x_d(t) [m] on an array of times (vectorised)."""
         t = jnp.asarray(t, dtype=float)
-        i = self._segment(t)
+        i = self.segment(t)
         return self.x_start[i] + self.slope[i] * (t - self.t_start[i])
 
     def initial_stroke(self) -> Array:

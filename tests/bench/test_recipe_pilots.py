@@ -118,3 +118,29 @@ def test_chi_budget_by_hand(tmp_path):
     assert "| A | 0.894 | 1.250 | 0.250 | 0.750 | 0.250 |" in md
     assert f"| {1 / 0.84 ** 0.5:.3f} | 0.840 |" in md
     assert "| C | undefined (T3) | 15.800 | 8.040 | 6.750 | 1.010 |" in md
+
+
+def test_chi_budget_over_two_runs_names_each_policy_by_its_run(tmp_path):
+    """The composite takes every index at its best over the policies of both runs, and the same
+    policy name in two runs gives two rows, each named after its run's folder."""
+    from epcjax.control.indices import INDEX_NAMES
+
+    base = {k: 1.0 for k in INDEX_NAMES}
+    runs = []
+    for run, smc3 in (("first", base | {"T1": 0.5}), ("second", base | {"s1": 0.0})):
+        (tmp_path / run / "benchmark").mkdir(parents=True)
+        pols = {"SMC3": {"nominal": {"members": [smc3]}}}
+        (tmp_path / run / "benchmark" / "policies.json").write_text(json.dumps({"policies": pols}))
+        runs.append(tmp_path / run / "benchmark")
+    budget = recipe_pilots.chi_budget(runs)
+    assert sorted(budget["policies"]) == ["SMC3 (first)", "SMC3 (second)"]
+    assert budget["policies"]["SMC3 (first)"]["T"] == pytest.approx(9.25)  # 9 x 1 + 0.5^2
+    # T1 0.5 from the first run, s1 0 from the second, every other index 1
+    assert budget["composite_chi"] == pytest.approx((9.25 + 5 * 0.75 + 2 * 0.01) ** -0.5)
+    out = tmp_path / "out"
+    a = _make_run(tmp_path / "a", {0: ([("m1", 100, 0.5)], ("m1", 0, 100, 0.5),
+                                       _paired(0.5, 8, -0.5, 0.125, 1.0, 1.0, 0, {}, False))})  # fmt: skip
+    recipe_pilots.main(["--run", f"a={a}", "--out", str(out), "--budget", str(runs[0]), "--budget", str(runs[1]),
+                        "--budget", str(tmp_path / "absent")])  # fmt: skip
+    md = (out / "summary.md").read_text()
+    assert "| SMC3 (second) |" in md and "first/benchmark`" in md and "absent" not in md

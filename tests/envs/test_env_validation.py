@@ -33,6 +33,7 @@ def params():
         (dict(rel_box=((0.8, NAN), (0.9, 1.1), (0.7, 1.3))), r"0 < lo <= hi"),
         (dict(rel_box=((0.8, 1.2), (0.9, 1.1))), r"rel_box must have shape \(3, 2\)"),
         (dict(w_air=NAN), r"w_air must be finite and >= 0"),
+        (dict(w_over=-5.0), r"w_over must be finite and >= 0, got -5.0"),
         (dict(randomize=1.5), r"randomize must lie in \[0, 1\]"),
         (dict(max_steps=0), r"max_steps must be >= 1"),
     ],

@@ -31,7 +31,8 @@ def m1(m1_env, short_ref):
 
 
 def _terms(info):
-    return float(info["reward_track"] + info["reward_act"] + info["reward_air"] + info["reward_ic1"] + info["reward_band"])
+    return float(info["reward_track"] + info["reward_act"] + info["reward_air"] + info["reward_ic1"] + info["reward_band"]
+                 + info["reward_over"])
 
 
 def test_reward_is_the_sum_of_its_terms_and_each_term_responds(m1):
@@ -72,6 +73,29 @@ def test_the_band_term_costs_the_excess_beyond_4_percent_once_the_reference_sett
     early = eqx.tree_at(lambda s: s.k, off, jnp.asarray(10, jnp.int32))
     assert float(step(early, [0, 0, 0, 0], p)[3]["reward_band"]) == 0.0
     assert float(step(off, [0, 0, 0, 0])[3]["reward_band"]) == 0.0
+
+
+def test_the_overshoot_term_charges_the_growth_of_the_segments_peak_once(m1):
+    """A reference that jumped down from 6 mm to 5.2 mm at 10 ms, the piston at rest at 5 mm:
+    2 % of X100 past it. The first interval is charged w_over (100 o)^2 (o from the info's x_ref
+    and x_pst), the next one only the peak's growth (nothing while the piston rests), and the
+    term is 0 with w_over = 0 (the default)."""
+    from epcjax.control.sequences import N_SEGMENTS, Reference
+
+    env, s0, step = m1
+    p = env.params.replace(w_over=2.0)
+    t = [0.0, 0.01] + [2.0 + i for i in range(N_SEGMENTS - 2)]
+    down = Reference(np.asarray(t), np.asarray([6e-3] + [5.2e-3] * (N_SEGMENTS - 1)), np.zeros(N_SEGMENTS), horizon=1.0)
+    at = eqx.tree_at(lambda s: (s.ref, s.k), s0, (down, jnp.asarray(4, jnp.int32)))
+    _, s1, r1, i1 = step(at, [0, 0, 0, 0], p)
+    o = (float(i1["x_ref"]) - float(i1["x_pst"])) / 1e-2
+    assert o == pytest.approx(0.02, abs=1e-4)
+    assert float(i1["reward_over"]) == pytest.approx(-2.0 * (100 * o) ** 2, rel=1e-9)
+    assert r1 == pytest.approx(_terms(i1), abs=1e-12)
+    assert float(s1.overshoot_peak) == pytest.approx(o, rel=1e-12)
+    _, _, _, i2 = step(s1, [0, 0, 0, 0], p)
+    assert abs(float(i2["reward_over"])) < 1e-3 * abs(float(i1["reward_over"]))
+    assert float(step(at, [0, 0, 0, 0])[3]["reward_over"]) == 0.0
 
 
 def test_holding_a_valve_open_is_not_a_new_actuation(m1):

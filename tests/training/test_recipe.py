@@ -234,6 +234,22 @@ def test_unknown_recipe_names_list_the_known_ones():
         load_recipe("/nonexistent/r.toml")
 
 
+def test_the_shipped_overshoot_recipe_is_the_benchmarked_pilot():
+    """training/recipes/m0-overshoot.toml reproduces the pilot whose 5 seeds are benchmarked in
+    bench/results/rl/recipe-pilots/m0-overshoot: every setting equal but the name, and the
+    pilot's recorded run (recipe.json) has those settings too."""
+    from training.recipe import load_recipe
+
+    pilot = ROOT / "bench/results/rl/recipe-pilots/m0-overshoot"
+    shipped, toml = load_recipe("m0-overshoot").as_dict(), load_recipe(pilot / "recipe.toml").as_dict()
+    ran = json.loads((pilot / "recipe.json").read_text())
+    for d in (shipped, toml, ran):
+        d.pop("name")
+    assert shipped == toml
+    assert {k: v for k, v in ran.items() if k in shipped} == shipped
+    assert shipped["env"]["w_over"] == 2.0
+
+
 def test_the_shipped_recipe_trains_on_the_stored_identification_of_m1():
     """m0-pwm's first stage is M1 with the parameters `epcjax identify --task simplify` fitted
     to M0 (the stored result), to the 4 digits the recipe writes."""
