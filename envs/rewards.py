@@ -13,8 +13,9 @@ reward is replaced by -10.
 
 The overshoot term charges each segment of the reference entered downwards (a jump and its ramp,
 the window of s_k) the square of its largest overshoot (`overshoot`) once, as it grows: summed
-over the segment it is w_over m^2 in %^2, the form in which (5.31) weighs s1..s6 (0.75 per %^2), where a
-linear cost on e > 0 charges a 1 % overshoot about as little as 1 % of lag.
+over the segment it is w_over m^2 in %^2, the form in which (5.31) weighs s1..s6 (0.75 per
+%^2), where a linear cost on e > 0 charges a 1 % overshoot as little as 1 % of lag behind a
+jump up.
 """
 
 from __future__ import annotations

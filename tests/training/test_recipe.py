@@ -236,15 +236,17 @@ def test_unknown_recipe_names_list_the_known_ones():
 
 def test_the_shipped_overshoot_recipe_is_the_benchmarked_pilot():
     """training/recipes/m0-overshoot.toml reproduces the pilot whose 5 seeds are benchmarked in
-    bench/results/rl/recipe-pilots/m0-overshoot: every setting equal but the name, and the
-    pilot's recorded run (recipe.json) has those settings too."""
+    bench/results/rl/recipe-pilots/m0-overshoot: every setting equal but the name and the default
+    seeds (the pilot ran with ``--seeds 0,1,2,3,4``, the shipped file trains those by default),
+    and the pilot's recorded run (recipe.json) has those settings too."""
     from training.recipe import load_recipe
 
     pilot = ROOT / "bench/results/rl/recipe-pilots/m0-overshoot"
     shipped, toml = load_recipe("m0-overshoot").as_dict(), load_recipe(pilot / "recipe.toml").as_dict()
     ran = json.loads((pilot / "recipe.json").read_text())
+    assert shipped["seeds"] == [0, 1, 2, 3, 4]
     for d in (shipped, toml, ran):
-        d.pop("name")
+        d.pop("name"), d.pop("seeds")
     assert shipped == toml
     assert {k: v for k, v in ran.items() if k in shipped} == shipped
     assert shipped["env"]["w_over"] == 2.0
