@@ -12,9 +12,9 @@ most; then each criterion of the target, `training.benchmark.TARGET`, against th
 each recipe) and ``OUT/curves.png`` (validation score against env steps, one line per seed, the
 selected policy marked; the held-out chi of every seed beside SMC3's and the target's chi), and,
 from benchmark runs (``--budget``, repeatable; the longer-M0 pilot's, which has every controller,
-and the overshoot pilot's), where chi goes on the nominal plant: the weighted squares of (5.31) split into times, overshoots and
-eps2, and the chi of every index at its best over those policies. Nothing is run: it only reads,
-so it can run beside training.
+and the overshoot pilot's), where chi goes on the nominal plant: the weighted squares of (5.31)
+split into times, overshoots and eps2, and the chi of every index at its best over those
+policies. Nothing is run: it only reads, so it can run beside training.
 
 Default runs: the shipped ``m0-pwm`` (bench/results/rl/recipe-m0-pwm, benchmarked in
 bench/results/rl/benchmark-recipe-noise0) and every pilot of bench/results/rl/recipe-pilots that
@@ -93,7 +93,7 @@ def read_run(train_dir: Path, bench_dir: Path) -> dict:
             "integrator": bench["integrator"], "smc3": paired["SMC3"], "seeds": seeds}  # fmt: skip
 
 
-def chi_budget(bench_dirs: Path | list[Path]) -> dict:
+def chi_budget(bench_dirs: list[Path]) -> dict:
     """Where chi (5.31) goes on the nominal plant: per policy of the benchmark runs, the weighted
     squares 1/chi^2 = sum w_i index_i^2 split into the times (T), the overshoots s1..s6 [%] and
     the two eps2 [%]; and the chi of a composite that takes every index at its best over all those
@@ -101,9 +101,8 @@ def chi_budget(bench_dirs: Path | list[Path]) -> dict:
     (RUN)``, RUN the folder that holds the run's ``benchmark/``."""
     from epcjax.control.indices import ENGAGE_S_NAMES, INDEX_NAMES, WEIGHTS, chi
 
-    dirs = [bench_dirs] if isinstance(bench_dirs, Path) else list(bench_dirs)
     rows, best = {}, {}
-    for bench_dir in dirs:
+    for bench_dir in bench_dirs:
         bench = json.loads((bench_dir / "policies.json").read_text())
         for name, pol in bench["policies"].items():
             m = pol["nominal"]["members"][0]
@@ -115,10 +114,10 @@ def chi_budget(bench_dirs: Path | list[Path]) -> dict:
                 group = "s" if k in ENGAGE_S_NAMES else "eps2" if k.startswith("eps2") else "T"
                 parts[group] += WEIGHTS[k] * m[k] ** 2
                 best[k] = min(best.get(k, math.inf), m[k])
-            label = f"{name} ({bench_dir.resolve().parent.name})" if len(dirs) > 1 else name
+            label = f"{name} ({bench_dir.resolve().parent.name})" if len(bench_dirs) > 1 else name
             rows[label] = {**parts, "undefined": undefined, "chi": math.nan if undefined else chi(m)}
     composite = chi(best) if len(best) == len(INDEX_NAMES) else math.nan
-    return {"bench_dirs": [_shown(d) for d in dirs], "policies": rows, "composite": best, "composite_chi": composite}
+    return {"bench_dirs": [_shown(d) for d in bench_dirs], "policies": rows, "composite": best, "composite_chi": composite}
 
 
 def budget_markdown(budget: dict) -> str:

@@ -108,7 +108,7 @@ def test_chi_budget_by_hand(tmp_path):
     c = {k: 1.0 for k in INDEX_NAMES} | {"T0-95%": 0.2, "s6": 2.0, "eps2_engagement": 10.0, "T3": None}
     pols = {name: {"nominal": {"members": [m]}} for name, m in (("A", a), ("B", b), ("C", c))}
     (tmp_path / "policies.json").write_text(json.dumps({"policies": pols}))
-    budget = recipe_pilots.chi_budget(tmp_path)
+    budget = recipe_pilots.chi_budget([tmp_path])
     parts = {n: ({g: p[g] for g in ("T", "s", "eps2")}, p["undefined"]) for n, p in budget["policies"].items()}
     assert parts["A"][0] == pytest.approx({"T": 0.25, "s": 0.75, "eps2": 0.25}) and parts["A"][1] == []
     assert parts["B"][0] == pytest.approx({"T": 0.10, "s": 3.0, "eps2": 0.0}) and parts["B"][1] == []
